@@ -1,0 +1,1 @@
+"""The correspondence network, its training data, training and inference (never imports bpy)."""
