@@ -1,0 +1,88 @@
+"""Mesh files in, plain arrays out, with clear errors for what users actually bring.
+
+Scans (.ply / .obj / .glb / .gltf) are returned in scan coordinates, metres, +Z up:
+PLY and OBJ numbers are taken as they are (ScanNet's ``_vh_clean_2.ply`` is already
+in that frame); glTF files are +Y up by definition, so they are turned back to +Z up
+the way Blender's importer does. CAD models are returned in their raw frame, as stored.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FormatError
+from .geometry import Z_UP_TO_Y_UP
+
+SCAN_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
+CAD_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")
+# A room-scale scan wider than this is in the wrong unit (cm or mm), not a big room.
+MAX_SCAN_EXTENT_M = 200.0
+
+
+@dataclass
+class MeshData:
+    vertices: np.ndarray            # (N, 3) float64
+    faces: np.ndarray               # (M, 3) int64
+    colors: np.ndarray | None = None  # (N, 4) uint8 RGBA per vertex, or None
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return np.stack([self.vertices.min(0), self.vertices.max(0)])
+
+
+def load_mesh(path: str | Path, gltf_to_z_up: bool = False) -> MeshData:
+    """Read a triangle mesh; raises FileNotFoundError or FormatError naming the file."""
+    import trimesh  # imported here: registering the add-on must not need it
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such mesh file")
+    suffix = path.suffix.lower()
+    if suffix not in CAD_SUFFIXES:
+        raise FormatError(path, "", f"unsupported mesh type {suffix!r} (use one of {', '.join(CAD_SUFFIXES)})")
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
+    except Exception as e:  # trimesh raises many kinds for corrupt files
+        raise FormatError(path, "", f"cannot read mesh: {type(e).__name__}: {e}") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0 or len(loaded.faces) == 0:
+        raise FormatError(path, "", "the file holds no triangles")
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    faces = np.asarray(loaded.faces, dtype=np.int64)
+    if not np.all(np.isfinite(vertices)):
+        raise FormatError(path, "vertices", "contain NaN or infinite coordinates")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise FormatError(path, "faces", "reference vertices that do not exist")
+    colors = None
+    if loaded.visual is not None and loaded.visual.kind == "vertex":
+        vc = np.asarray(loaded.visual.vertex_colors)
+        if vc.shape == (len(vertices), 4):
+            colors = vc.astype(np.uint8)
+    if gltf_to_z_up and suffix in (".glb", ".gltf"):
+        vertices = vertices @ Z_UP_TO_Y_UP[:3, :3]  # inverse of the +Z-up to +Y-up rotation
+    return MeshData(vertices, faces, colors)
+
+
+def load_scan_mesh(path: str | Path) -> MeshData:
+    """A scan mesh in scan coordinates (metres, +Z up), checked for a plausible unit."""
+    path = Path(path)
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise FormatError(path, "", f"unsupported scan type {path.suffix!r} (use one of {', '.join(SCAN_SUFFIXES)})")
+    mesh = load_mesh(path, gltf_to_z_up=True)
+    extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    if extent > MAX_SCAN_EXTENT_M:
+        raise FormatError(path, "vertices", f"the scan spans {extent:.0f} units; scans must be in metres "
+                                            f"(this looks like centimetres or millimetres: scale it by 0.01 or 0.001)")
+    return mesh
+
+
+def load_cad_mesh(path: str | Path) -> MeshData:
+    """A CAD model in its raw frame (ShapeNet convention: +Y up, front -Z)."""
+    return load_mesh(path, gltf_to_z_up=False)
+
+
+def cad_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(center, half extents) of the axis-aligned box of raw CAD vertices, as the annotations store them."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
