@@ -1,0 +1,1 @@
+"""The project's own data, in the real datasets' formats (ShapeNet, ScanNet, Scan2CAD)."""
