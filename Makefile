@@ -1,0 +1,34 @@
+# The README's two commands (make demo, make test) set everything up on a fresh machine.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+DEMO_OUT := out/demo
+
+.PHONY: demo test extension clean
+
+$(STAMP): pyproject.toml constraints.txt
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "Python 3.11 is needed (the bpy module exists only for it): make PYTHON=python3.11 ...")'
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# The CPU build of torch first, so nothing pulls a CUDA build of several GB.
+	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python batch.py --data demo --scan scene_demo_00 \
+		--glb $(DEMO_OUT)/scene_demo_00.glb --png $(DEMO_OUT)/scene_demo_00.png
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# dist/scan2cad-<version>.zip, with the pure-Python wheel of trimesh that Blender lacks.
+extension: $(STAMP)
+	rm -rf build/wheels
+	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d build/wheels \
+		"trimesh==$$($(BIN)/python -c 'import trimesh; print(trimesh.__version__)')"
+	$(BIN)/scan2cad extension --out dist --wheels build/wheels
+
+clean:
+	rm -rf out dist build .pytest_cache

@@ -1,0 +1,91 @@
+"""The headless batch job behind ``batch.py``: a scene from a Scan2CAD annotation (or an
+alignment result JSON), written out as .glb, a preview .png and optionally a .blend.
+
+Runs inside Blender (``blender -b --python-exit-code 1 --python batch.py -- ARGS``) or with
+the bpy module (``python batch.py ARGS``); timers do not fire in either, so everything is
+called directly. Exits 0 on success, 2 with a one-line message on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="batch.py",
+        description="Build a Blender scene of a scan and its posed CAD models and export it. The poses come "
+                    "from the dataset's annotation of the scan, or from an alignment result JSON (--result).")
+    p.add_argument("--data", required=True, help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
+    p.add_argument("--scan", required=True, help="scan id, e.g. scene0470_00")
+    p.add_argument("--result", help="alignment result JSON to place instead of the annotation")
+    p.add_argument("--scans", help="ScanNet-layout scans folder (default DATA/scans)")
+    p.add_argument("--shapenet", help="ShapeNet-layout CAD library (default DATA/shapenet)")
+    p.add_argument("--glb", help="write the clean scene to this .glb")
+    p.add_argument("--with-scan", action="store_true", help="include the scan mesh in the .glb")
+    p.add_argument("--png", help="render a preview picture to this .png")
+    p.add_argument("--blend", help="save the scene to this .blend")
+    p.add_argument("--size", default="960x720", help="preview size WIDTHxHEIGHT (default 960x720)")
+    return p
+
+
+def _script_args(argv: list[str] | None) -> list[str]:
+    if argv is not None:
+        return argv
+    # Inside Blender the script's own arguments follow "--".
+    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+
+
+def run(args) -> dict:
+    import bpy
+
+    from ..core.datasets import Dataset
+    from ..core.results import read_result_json
+    from . import scene
+
+    started = time.perf_counter()
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if args.result:
+        dataset = Dataset(args.data, scans=args.scans, shapenet=args.shapenet)
+        result = read_result_json(args.result)
+        with scene.scene_transaction():
+            scene.import_scan(dataset.scan_mesh_path(args.scan), args.scan)
+            placed = scene.place_alignments(result.alignments, dataset.library())
+    else:
+        created = scene.import_annotation(args.data, args.scan, with_scan=True, shapenet=args.shapenet, scans=args.scans)
+        placed = [o for o in created if scene.PROP_KEY in o]
+    outputs = {}
+    if args.glb:
+        outputs["glb"] = str(scene.export_glb(args.glb, with_scan=args.with_scan))
+    if args.png:
+        outputs["png"] = str(scene.render_preview(args.png, width, height))
+    if args.blend:
+        Path(args.blend).parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.blend).resolve()), check_existing=False)
+        outputs["blend"] = args.blend
+    return {"objects": len(placed), "outputs": outputs, "seconds": time.perf_counter() - started}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ..core.errors import FormatError
+
+    args = build_parser().parse_args(_script_args(argv))
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        print("error: batch.py needs Blender: run it with 'blender -b --python batch.py -- ARGS', "
+              "or install the bpy module (pip install bpy==5.0.1)", file=sys.stderr)
+        return 2
+    try:
+        summary = run(args)
+    except (FormatError, FileNotFoundError, KeyError, ValueError) as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+    print(f"{args.scan}: placed {summary['objects']} CAD models in {summary['seconds']:.1f} s")
+    for kind, path in summary["outputs"].items():
+        print(f"  wrote {kind}: {path}")
+    return 0

@@ -1,0 +1,87 @@
+"""Operators that build and export scenes: thin wrappers over ``blender.scene``."""
+from __future__ import annotations
+
+import bpy
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..blender import scene
+
+# What a user can get wrong in a file or a folder: reported in the status bar, scene untouched.
+USER_ERRORS = (ValueError, FileNotFoundError, KeyError, OSError)
+
+
+def _report_error(op, error: Exception) -> set[str]:
+    message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+    op.report({"ERROR"}, message)
+    return {"CANCELLED"}
+
+
+class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
+    """Import a scan mesh (.ply, .obj, .glb) into the "Scan" collection, in scan coordinates"""
+
+    bl_idname = "scan2cad.import_scan"
+    bl_label = "Import Scan"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: bpy.props.StringProperty(default="*.ply;*.obj;*.glb;*.gltf", options={"HIDDEN"})
+
+    def execute(self, context):
+        try:
+            obj = scene.import_scan(self.filepath)
+        except USER_ERRORS as e:
+            return _report_error(self, e)
+        self.report({"INFO"}, f"Imported scan {obj.name} ({len(obj.data.vertices)} vertices)")
+        return {"FINISHED"}
+
+
+class SCAN2CAD_OT_import_annotation(bpy.types.Operator):
+    """Import an annotated scan and place its CAD models with their exact poses"""
+
+    bl_idname = "scan2cad.import_annotation"
+    bl_label = "Import Scan2CAD Annotation"
+    bl_options = {"REGISTER", "UNDO"}
+
+    dataset_dir: bpy.props.StringProperty(name="Dataset", subtype="DIR_PATH",
+                                          description="Dataset folder (defaults to the panel's)")
+    scan_id: bpy.props.StringProperty(name="Scan ID", description="Scan id (defaults to the panel's)")
+    with_scan: bpy.props.BoolProperty(name="Import Scan", default=True, description="Import the scan mesh too")
+
+    def execute(self, context):
+        settings = context.scene.scan2cad
+        dataset_dir = self.dataset_dir or bpy.path.abspath(settings.dataset_dir)
+        scan_id = self.scan_id or settings.scan_id
+        if not dataset_dir or not scan_id:
+            self.report({"ERROR"}, "Choose a dataset folder and a scan id first")
+            return {"CANCELLED"}
+        try:
+            created = scene.import_annotation(dataset_dir, scan_id, with_scan=self.with_scan)
+        except USER_ERRORS as e:
+            return _report_error(self, e)
+        n_cad = sum(1 for o in created if scene.PROP_KEY in o)
+        self.report({"INFO"}, f"Placed {n_cad} CAD models of {scan_id}")
+        return {"FINISHED"}
+
+
+class SCAN2CAD_OT_export_scene(bpy.types.Operator, ExportHelper):
+    """Export the placed CAD models (optionally with the scan) to a .glb file"""
+
+    bl_idname = "scan2cad.export_scene"
+    bl_label = "Export Clean Scene"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".glb"
+    filter_glob: bpy.props.StringProperty(default="*.glb", options={"HIDDEN"})
+    with_scan: bpy.props.BoolProperty(name="Include Scan", default=False,
+                                      description="Export the scan mesh together with the CAD models")
+
+    def invoke(self, context, event):
+        self.with_scan = context.scene.scan2cad.export_with_scan
+        return ExportHelper.invoke(self, context, event)
+
+    def execute(self, context):
+        try:
+            path = scene.export_glb(self.filepath, with_scan=self.with_scan)
+        except USER_ERRORS as e:
+            return _report_error(self, e)
+        self.report({"INFO"}, f"Wrote {path}")
+        return {"FINISHED"}
