@@ -32,12 +32,6 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _cmd_scene(args) -> int:
-    from .blender.batch import main as batch_main
-
-    return batch_main(args.batch_args)
-
-
 def _cmd_make_demo_data(args) -> int:
     from .synth.demo import make_demo_dataset
 
@@ -76,8 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the headless batch job of batch.py (needs the bpy module); "
                                    "arguments after 'scene' are those of batch.py, see 'scan2cad scene --help'.",
                        add_help=False)
-    p.add_argument("batch_args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_cmd_scene)
 
     p = sub.add_parser("make-demo-data", help="regenerate the embedded demo dataset",
                        description="Write the small demo dataset (a furnished room scan, simple CAD models in ShapeNet "
@@ -99,6 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from .core.errors import FormatError
 
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["scene"]:  # batch.py's own parser takes the rest, --help included
+        from .blender.batch import main as batch_main
+
+        return batch_main(argv[1:], prog="scan2cad scene")
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="batch.py",
+        prog=prog,
         description="Build a Blender scene of a scan and its posed CAD models and export it. The poses come "
                     "from the dataset's annotation of the scan, or from an alignment result JSON (--result).")
     p.add_argument("--data", required=True, help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
@@ -69,10 +69,10 @@ def run(args) -> dict:
     return {"objects": len(placed), "outputs": outputs, "seconds": time.perf_counter() - started}
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "batch.py") -> int:
     from ..core.errors import FormatError
 
-    args = build_parser().parse_args(_script_args(argv))
+    args = build_parser(prog).parse_args(_script_args(argv))
     try:
         import bpy  # noqa: F401
     except ImportError:

@@ -50,7 +50,7 @@ def test_core_and_model_never_import_bpy():
             assert "import bpy" not in text and "from bpy" not in text and "mathutils" not in text, path
 
 
-@pytest.mark.parametrize("command", ["evaluate", "make-demo-data", "extension"])
+@pytest.mark.parametrize("command", ["evaluate", "make-demo-data", "extension", "scene"])
 def test_every_subcommand_explains_itself(command):
     proc = subprocess.run([sys.executable, "-m", "scan2cad", command, "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "usage: scan2cad " + command in proc.stdout
