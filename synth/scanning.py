@@ -1,0 +1,318 @@
+"""Simulated RGB-D scanning: a hand-held trajectory, noisy structured-light depth, and
+volumetric fusion into a truncated SDF from which the scan mesh is extracted.
+
+- Depth is ray cast with Embree (through trimesh) at a reduced resolution of a
+  Structure-sensor-like camera (58 x 45 degrees field of view).
+- Noise, after what structured-light sensors do: axial noise growing with the square of
+  the distance (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2, the Kinect model of Nguyen et al.
+  2012), disparity quantisation (1/8 pixel), lost returns at grazing angles, in the
+  projector's shadow beside depth edges and on thin, isolated structures, random
+  dropout blobs, a limited range, and a small drift of the estimated camera pose.
+- Fusion (Curless and Levoy 1996): projective truncated signed distances averaged in
+  3 cm voxels, truncated at 15 cm; voxels never observed are unknown. Colours are fused
+  near the surface. The mesh is the zero level set (marching cubes) of observed voxels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+VOXEL = 0.03
+TRUNCATION = 0.15
+
+
+@dataclass
+class Camera:
+    width: int = 160
+    height: int = 120
+    fov_x_deg: float = 58.0
+    min_range: float = 0.35
+    max_range: float = 4.0
+
+    @property
+    def focal(self) -> float:
+        return self.width / 2 / np.tan(np.radians(self.fov_x_deg) / 2)
+
+    def ray_directions(self) -> np.ndarray:
+        """(H*W, 3) unit rays in the camera frame (x right, y down, z forward)."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d = np.stack([(u - self.width / 2) / self.focal, (v - self.height / 2) / self.focal, np.ones_like(u)], -1)
+        return (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
+
+
+@dataclass
+class SceneGeometry:
+    mesh: trimesh.Trimesh       # everything the sensor can see
+    face_instance: np.ndarray   # (F,) instance of each face: 0 the room shell, then objects, then clutter
+    colours: np.ndarray         # (instances, 3) base colour of each instance, 0..1
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-world rotation (columns: right, down, forward) looking from eye at target, +Z up."""
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    right = np.cross(f, [0, 0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.array([1.0, 0, 0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    return np.stack([right, down, f], axis=1)
+
+
+def trajectory(room, rng, n_frames: int, targets: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Camera poses (R, eye) of a person walking part of a loop through the room's free space at
+    eye height, looking at furniture; backs, undersides and some corners stay unseen."""
+    (x0, y0), (x1, y1) = room.bounds
+    free = []
+    for _ in range(400):
+        p = rng.uniform([x0 + 0.5, y0 + 0.5], [x1 - 0.5, y1 - 0.5])
+        if room.contains(p[None], 0.5)[0] and not any(_in_quad(p, pl.footprint, 0.3) for pl in room.placements):
+            free.append(p)
+        if len(free) >= 7:
+            break
+    if len(free) < 2:
+        free = [np.array([(x0 + x1) / 2, (y0 + y1) / 2]), np.array([(x0 + x1) / 2 + 0.3, (y0 + y1) / 2])]
+    free = np.asarray(free)
+    centre = free.mean(0)
+    order = np.argsort(np.arctan2(free[:, 1] - centre[1], free[:, 0] - centre[0]))
+    loop = np.vstack([free[order], free[order][:1]])
+    # Walk a part of the loop (never the whole room), sampled evenly by distance.
+    seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    start = rng.uniform(0, s[-1])
+    walked = s[-1] * rng.uniform(0.7, 1.0)
+    path_s = (start + np.linspace(0, walked, n_frames)) % s[-1]
+    xy = np.stack([np.interp(path_s, s, loop[:, 0]), np.interp(path_s, s, loop[:, 1])], 1)
+    height = rng.uniform(1.25, 1.65) + 0.03 * np.sin(np.linspace(0, 6 * np.pi, n_frames))
+    # Look at a slowly changing sequence of targets: mostly furniture, sometimes a sweep of the walls.
+    n_keys = max(2, n_frames // 20)
+    walls = room.walls()
+    keys = []
+    for _ in range(n_keys):
+        if len(targets) and rng.random() < 0.65:
+            keys.append(targets[rng.integers(len(targets))] + rng.normal(0, 0.2, 3) * [1, 1, 0.3])
+        else:
+            a, b, _ = walls[rng.integers(len(walls))]
+            keys.append(np.array([*(a + (b - a) * rng.uniform(0.1, 0.9)), rng.uniform(0.3, 1.6)]))
+    keys = np.asarray(keys)
+    t = np.linspace(0, n_keys - 1, n_frames)
+    look = np.stack([np.interp(t, np.arange(n_keys), keys[:, i]) for i in range(3)], 1)
+    poses = []
+    for i in range(n_frames):
+        eye = np.array([xy[i, 0], xy[i, 1], height[i]])
+        target = look[i]
+        if np.linalg.norm(target[:2] - eye[:2]) < 0.6:  # too close to look at: look ahead instead
+            ahead = xy[min(i + 1, n_frames - 1)] - xy[max(i - 1, 0)]
+            target = eye + np.array([*(ahead / (np.linalg.norm(ahead) + 1e-9)), -0.4])
+        poses.append((look_at(eye, target), eye))
+    return poses
+
+
+def _in_quad(p, quad, margin) -> bool:
+    o, ex, ey = quad[0], quad[1] - quad[0], quad[3] - quad[0]
+    u = np.dot(p - o, ex) / np.dot(ex, ex)
+    v = np.dot(p - o, ey) / np.dot(ey, ey)
+    mu, mv = margin / np.linalg.norm(ex), margin / np.linalg.norm(ey)
+    return -mu <= u <= 1 + mu and -mv <= v <= 1 + mv
+
+
+class DepthSensor:
+    """Ray-cast depth and colour with a structured-light noise model."""
+
+    BASELINE_FOCAL = 43.5  # focal (px, at 640 wide) x baseline (m) of a Kinect-class sensor: disparity = fb / z
+
+    def __init__(self, geometry: SceneGeometry, camera: Camera, rng):
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        self.geometry, self.camera, self.rng = geometry, camera, rng
+        self.intersector = RayMeshIntersector(geometry.mesh)
+        self.rays = camera.ray_directions()
+        self.face_normals = np.asarray(geometry.mesh.face_normals)
+
+    def capture(self, R: np.ndarray, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(depth (H, W) metres along the optical axis, 0 where lost; colour (H, W, 3) 0..1)."""
+        cam = self.camera
+        dirs = self.rays @ R.T
+        origins = np.broadcast_to(eye, dirs.shape)
+        loc, ray_idx, tri = self.intersector.intersects_location(origins, dirs, multiple_hits=False)
+        depth = np.zeros(len(dirs))
+        colour = np.zeros((len(dirs), 3))
+        if len(ray_idx):
+            z = (loc - eye) @ R[:, 2]
+            cos_inc = np.abs(np.sum(self.face_normals[tri] * dirs[ray_idx], axis=1))
+            # Grazing returns are lost: always below ~8 degrees, often below ~25.
+            keep = self.rng.random(len(z)) < np.clip((cos_inc - 0.12) / 0.3, 0, 1)
+            keep &= (z > cam.min_range) & (z < cam.max_range)
+            z = z + self.rng.normal(0, 1, len(z)) * (0.0012 + 0.0019 * (z - 0.4) ** 2)
+            fb = self.BASELINE_FOCAL * cam.width / 640
+            disparity = np.round(fb / np.maximum(z, 1e-3) * 8 * 640 / cam.width) / (8 * 640 / cam.width)
+            z = fb / np.maximum(disparity, 1e-6)
+            depth[ray_idx[keep]] = z[keep]
+            inst = self.geometry.face_instance[tri]
+            shade = 0.55 + 0.45 * cos_inc
+            colour[ray_idx] = self.geometry.colours[inst] * shade[:, None]
+        depth = depth.reshape(cam.height, cam.width)
+        colour = colour.reshape(cam.height, cam.width, 3)
+        depth = self._lose_returns(depth)
+        exposure = self.rng.uniform(0.85, 1.15)
+        colour = np.clip(colour * exposure + self.rng.normal(0, 0.02, colour.shape), 0, 1)
+        return depth, colour
+
+    def _lose_returns(self, depth: np.ndarray) -> np.ndarray:
+        valid = depth > 0
+        # The projector's shadow: a pixel or two lost beside each edge where the depth jumps back.
+        left = np.zeros_like(depth)
+        left[:, 1:] = depth[:, :-1]
+        jump = valid & (left > 0) & (depth - left > 0.04 * depth)
+        shadow = jump.copy()
+        shadow[:, 1:] |= jump[:, :-1]
+        # Thin and isolated structures: few valid neighbours at a similar depth.
+        padded = np.pad(depth, 1)
+        similar = np.zeros(depth.shape, dtype=np.int32)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                nb = padded[dy:dy + depth.shape[0], dx:dx + depth.shape[1]]
+                similar += (nb > 0) & (np.abs(nb - depth) < 0.03 * np.maximum(depth, 1e-3))
+        isolated = valid & (similar < 4) & (self.rng.random(depth.shape) < 0.7)
+        # Dropout blobs (specular and dark surfaces, interference).
+        coarse = self.rng.random((depth.shape[0] // 8 + 1, depth.shape[1] // 8 + 1)) < 0.04
+        blobs = np.kron(coarse, np.ones((8, 8), dtype=bool))[:depth.shape[0], :depth.shape[1]]
+        out = depth.copy()
+        out[shadow | isolated | blobs] = 0.0
+        return out
+
+
+@dataclass
+class FusedVolume:
+    tsdf: np.ndarray      # (X, Y, Z) metres, truncated to [-TRUNCATION, TRUNCATION]
+    weight: np.ndarray    # (X, Y, Z) number of observations; 0 = unknown
+    colour: np.ndarray    # (X, Y, Z, 3) 0..1
+    origin: np.ndarray    # world position of voxel (0, 0, 0)'s centre
+    voxel: float = VOXEL
+
+    def grid2world(self) -> np.ndarray:
+        M = np.eye(4) * self.voxel
+        M[3, 3] = 1.0
+        M[:3, 3] = self.origin
+        return M
+
+    def release_sdf(self) -> np.ndarray:
+        """The SDF as the release stores it: unknown space at -truncation."""
+        return np.where(self.weight > 0, self.tsdf, -TRUNCATION).astype(np.float32)
+
+
+def fuse(frames, camera: Camera, bounds_min: np.ndarray, bounds_max: np.ndarray,
+         voxel: float = VOXEL, truncation: float = TRUNCATION) -> FusedVolume:
+    """Projective TSDF fusion of (depth, colour, R, eye) frames over a box of the scene.
+
+    Each frame touches only the block of voxels around its view frustum (about a tenth of
+    a room), which is what makes fusion cheap enough to run per scene on a laptop CPU.
+    """
+    origin = np.asarray(bounds_min, dtype=np.float64) + voxel / 2
+    dims = np.ceil((np.asarray(bounds_max) - bounds_min) / voxel).astype(int)
+    tsdf = np.zeros(dims, dtype=np.float32)
+    weight = np.zeros(dims, dtype=np.float32)
+    colour = np.zeros((*dims, 3), dtype=np.float32)
+    colour_weight = np.zeros(dims, dtype=np.float32)
+    f, cx, cy = camera.focal, camera.width / 2, camera.height / 2
+    far = camera.max_range + truncation
+    corners_cam = np.array([[sx * cx / f * z, sy * cy / f * z, z] for z in (camera.min_range, far)
+                            for sx in (-1, 1) for sy in (-1, 1)])
+    axes = [np.arange(n, dtype=np.float32) * voxel + o for n, o in zip(dims, origin.astype(np.float32))]
+    for depth, rgb, R, eye in frames:
+        corners = corners_cam @ R.T + eye
+        lo = np.clip(np.floor((corners.min(0) - origin) / voxel).astype(int), 0, dims)
+        hi = np.clip(np.ceil((corners.max(0) - origin) / voxel).astype(int) + 1, 0, dims)
+        if np.any(hi <= lo):
+            continue
+        gx, gy, gz = np.meshgrid(*(ax[a:b] - np.float32(e) for ax, a, b, e in zip(axes, lo, hi, eye)), indexing="ij")
+        Rf = R.astype(np.float32)
+        x = gx * Rf[0, 0] + gy * Rf[1, 0] + gz * Rf[2, 0]
+        y = gx * Rf[0, 1] + gy * Rf[1, 1] + gz * Rf[2, 1]
+        z = gx * Rf[0, 2] + gy * Rf[1, 2] + gz * Rf[2, 2]
+        front = z > camera.min_range
+        zs = np.where(front, z, np.float32(1))
+        u = np.floor(x / zs * f + cx).astype(np.int32)
+        v = np.floor(y / zs * f + cy).astype(np.int32)
+        inside = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        sel = np.nonzero(inside)
+        uu, vv, zz = u[sel], v[sel], z[sel]
+        d = depth[vv, uu]
+        sdf = d - zz
+        ok = (d > 0) & (sdf > -truncation)
+        cells = tuple(c[ok] + o for c, o in zip(sel, lo))
+        sdf, uu, vv = np.minimum(sdf[ok], truncation), uu[ok], vv[ok]
+        w = weight[cells]
+        tsdf[cells] = (tsdf[cells] * w + sdf) / (w + 1)
+        weight[cells] = w + 1
+        near = np.abs(sdf) < 2 * voxel
+        cc = tuple(c[near] for c in cells)
+        cw = colour_weight[cc][:, None]
+        colour[cc] = (colour[cc] * cw + rgb[vv[near], uu[near]]) / (cw + 1)
+        colour_weight[cc] += 1
+    return FusedVolume(tsdf, weight, colour, origin, voxel)
+
+
+def extract_mesh(volume: FusedVolume) -> trimesh.Trimesh:
+    """The zero level set of the observed part of the volume, normals towards the sensor, coloured."""
+    from skimage.measure import marching_cubes
+
+    verts, faces, _, _ = marching_cubes(volume.tsdf, level=0.0, spacing=(volume.voxel,) * 3, allow_degenerate=False)
+    # Unknown voxels hold no distance: a vertex on an edge that touches one is no surface
+    # (it is where observed space meets unknown space), so its faces go.
+    known = volume.weight > 0
+    grid = verts / volume.voxel
+    top = np.array(known.shape) - 1
+    lo = np.clip(np.floor(grid + 1e-6).astype(int), 0, top)
+    hi = np.clip(np.ceil(grid - 1e-6).astype(int), 0, top)
+    real = known[lo[:, 0], lo[:, 1], lo[:, 2]] & known[hi[:, 0], hi[:, 1], hi[:, 2]]
+    faces = faces[real[faces].all(axis=1)]
+    used = np.unique(faces)
+    remap = np.full(len(verts), -1)
+    remap[used] = np.arange(len(used))
+    verts, faces = verts[used], remap[faces]
+    # skimage's winding already faces the increasing (free, positive) side: towards the sensor.
+    ijk = np.clip(np.round(verts / volume.voxel).astype(int), 0, np.array(volume.tsdf.shape) - 1)
+    rgb = volume.colour[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    colours = np.hstack([np.clip(rgb * 255, 0, 255), np.full((len(rgb), 1), 255)]).astype(np.uint8)
+    mesh = trimesh.Trimesh(verts + volume.origin, faces, vertex_colors=colours, process=False)
+    return mesh
+
+
+def scan_room(geometry: SceneGeometry, room, rng, n_frames: int = 120, camera: Camera | None = None,
+              drift: bool = True) -> tuple[FusedVolume, trimesh.Trimesh, int]:
+    """Scan a scene: walk, capture, fuse (with the drifting pose estimate), extract the mesh.
+    Returns the volume, the mesh and the number of frames."""
+    camera = camera or Camera()
+    targets = np.array([p.pose.t + [0, 0, 0.3] for p in room.placements]) if room.placements else np.zeros((0, 3))
+    sensor = DepthSensor(geometry, camera, rng)
+    poses = trajectory(room, rng, n_frames, targets)
+    frames = []
+    drift_t, drift_r = np.zeros(3), np.zeros(3)
+    from ..core.geometry import so3_exp
+
+    for R, eye in poses:
+        depth, colour = sensor.capture(R, eye)
+        if drift:  # the tracker's estimate wanders off a little: a random walk
+            drift_t = drift_t + rng.normal(0, 0.0012, 3)
+            drift_r = drift_r + rng.normal(0, np.radians(0.04), 3)
+        frames.append((depth.astype(np.float32), colour.astype(np.float32), so3_exp(drift_r) @ R, eye + drift_t))
+    (x0, y0), (x1, y1) = room.bounds
+    lo = np.array([x0 - 0.1, y0 - 0.1, -0.1])
+    hi = np.array([x1 + 0.1, y1 + 0.1, room.height + 0.1])
+    volume = crop_to_observed(fuse(frames, camera, lo, hi))
+    return volume, extract_mesh(volume), len(frames)
+
+
+def crop_to_observed(volume: FusedVolume, margin: int = 2) -> FusedVolume:
+    """The box of observed voxels (plus a margin), as the release's grids span the scan only."""
+    known = np.argwhere(volume.weight > 0)
+    if len(known) == 0:
+        return volume
+    lo = np.maximum(known.min(0) - margin, 0)
+    hi = np.minimum(known.max(0) + margin + 1, volume.weight.shape)
+    block = tuple(slice(a, b) for a, b in zip(lo, hi))
+    return FusedVolume(volume.tsdf[block].copy(), volume.weight[block].copy(), volume.colour[block].copy(),
+                       volume.origin + lo * volume.voxel, volume.voxel)
