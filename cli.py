@@ -32,11 +32,14 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _cmd_make_demo_data(args) -> int:
-    from .synth.demo import make_demo_dataset
+def _cmd_synth(args) -> int:
+    from .synth.dataset import SynthSettings, make_dataset
 
-    out = make_demo_dataset(args.out, seed=args.seed)
-    print(f"wrote the demo dataset to {out}")
+    settings = SynthSettings(scenes=args.scenes, seed=args.seed, models_per_family=args.models_per_family,
+                             frames=args.frames, kinds=args.kinds.split(",") if args.kinds else SynthSettings().kinds,
+                             max_objects=args.max_objects, write_vox=not args.no_vox)
+    out = make_dataset(args.out, settings, workers=args.workers, overwrite=args.overwrite)
+    print(f"wrote {args.scenes} scenes to {out} (realism report: {out / 'realism.md'})")
     return 0
 
 
@@ -71,13 +74,24 @@ def build_parser() -> argparse.ArgumentParser:
                                    "arguments after 'scene' are those of batch.py, see 'scan2cad scene --help'.",
                        add_help=False)
 
-    p = sub.add_parser("make-demo-data", help="regenerate the embedded demo dataset",
-                       description="Write the small demo dataset (a furnished room scan, simple CAD models in ShapeNet "
-                                   "layout, Scan2CAD annotations). The committed demo/ folder was made with "
-                                   "'scan2cad make-demo-data --out demo --seed 0'.")
-    p.add_argument("--out", required=True, help="output dataset folder")
+    p = sub.add_parser("synth", help="generate a synthetic Scan2CAD dataset (CAD library, rooms, simulated scans)",
+                       description="Procedural CAD models in ShapeNet layout, furnished rooms, a simulated hand-held "
+                                   "RGB-D scan of each fused into an SDF (.vox) and a mesh (_vh_clean_2.ply), Scan2CAD "
+                                   "annotations with keypoint pairs, train/val/test splits with disjoint models, and a "
+                                   "realism report. The same arguments give the same bytes; rerunning an interrupted "
+                                   "run resumes it.")
+    p.add_argument("--out", required=True, help="output dataset folder (new, or one this command made)")
+    p.add_argument("--scenes", type=int, default=20, help="number of scenes (default 20)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.set_defaults(func=_cmd_make_demo_data)
+    p.add_argument("--models-per-family", type=int, default=24,
+                   help="CAD models drawn per family, split 70/15/15 into train/val/test (default 24)")
+    p.add_argument("--frames", type=int, default=200, help="depth frames per scan (default 200)")
+    p.add_argument("--kinds", help="comma-separated room kinds (office, meeting, living, bedroom, dining, bathroom)")
+    p.add_argument("--max-objects", type=int, default=30, help="most annotated objects per room (default 30)")
+    p.add_argument("--no-vox", action="store_true", help="do not write the fused SDF volumes (.vox)")
+    p.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
+    p.add_argument("--overwrite", action="store_true", help="replace whatever is in --out")
+    p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("extension", help="build the installable Blender extension zip",
                        description="Write dist/scan2cad-<version>.zip, installable with Blender's "
