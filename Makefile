@@ -17,8 +17,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python batch.py --data demo --scan scene_demo_00 \
-		--glb $(DEMO_OUT)/scene_demo_00.glb --png $(DEMO_OUT)/scene_demo_00.png
+	$(BIN)/python batch.py --data demo --scan scene0000_00 \
+		--glb $(DEMO_OUT)/scene0000_00.glb --png $(DEMO_OUT)/scene0000_00.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -18,7 +18,10 @@ from scan2cad.core.errors import FormatError
 from scan2cad.core.geometry import Z_UP_TO_Y_UP, z_up_to_y_up
 from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh
 
-SCAN_ID = "scene_demo_00"
+SCAN_ID = "scene0000_00"
+DEMO_ANNOTATION = Dataset(DEMO).annotation(SCAN_ID)
+N_MODELS = len(DEMO_ANNOTATION.models)
+N_MESHES = len({m.key for m in DEMO_ANNOTATION.models})
 pytestmark = pytest.mark.bpy
 
 
@@ -40,7 +43,21 @@ def snapshot():
     return {kind: sorted(i.name for i in getattr(bpy.data, kind))
             for kind in ("objects", "meshes", "collections", "materials", "cameras", "worlds")} | {
         "selected": sorted(o.name for o in bpy.context.view_layer.objects if o.select_get()),
-        "matrices": [np.round(np.array(o.matrix_world), 5).tolist() for o in bpy.data.objects]}
+        "matrices": Matrices(np.array([np.array(o.matrix_world) for o in bpy.data.objects]))}
+
+
+class Matrices:
+    """Object transforms, equal when they agree to float32 precision (Blender re-derives
+    matrix_world from location, rotation and scale when the depsgraph updates)."""
+
+    def __init__(self, values):
+        self.values = values
+
+    def __eq__(self, other):
+        return self.values.shape == other.values.shape and np.allclose(self.values, other.values, atol=1e-5)
+
+    def __repr__(self):
+        return f"Matrices({len(self.values)})"
 
 
 def add_user_cube():
@@ -72,14 +89,16 @@ def test_annotation_places_every_model_at_its_exact_pose():
     created = scene.import_annotation(DEMO, SCAN_ID)
     annotation = Dataset(DEMO).annotation(SCAN_ID)
     cads = [o for o in created if scene.PROP_KEY in o]
-    assert len(cads) == len(annotation.models) == 7
+    assert len(cads) == len(annotation.models) == N_MODELS
     for obj, m in zip(cads, annotation.models):
         assert np.allclose(scene.matrix_world_array(obj), annotation.cad_to_scan(m), atol=1e-5)
         assert obj["scan2cad_catid"] == m.catid and obj["scan2cad_id_cad"] == m.id_cad
         assert obj["scan2cad_sym"] == m.sym and obj.users_collection[0].name == "CAD"
         assert np.allclose(obj["scan2cad_center"], m.center, atol=1e-6)
-    chairs = [o for o in cads if o["scan2cad_category"] == "chair"]
-    assert len(chairs) == 3 and len({o.data.name for o in chairs}) == 1  # instances share one mesh
+    repeated = max(annotation.appearances().items(), key=lambda kv: kv[1])
+    chairs = [o for o in cads if o[scene.PROP_KEY] == repeated[0]]
+    assert repeated[1] > 1 and len(chairs) == repeated[1]
+    assert len({o.data.name for o in chairs}) == 1  # instances of one model share one mesh
     # The mesh holds the raw CAD vertices (no axis conversion): the pose does all the work.
     raw = load_cad_mesh(Dataset(DEMO).library().get(chairs[0]["scan2cad_catid"], chairs[0]["scan2cad_id_cad"]).path)
     co = np.empty(3 * len(chairs[0].data.vertices), dtype=np.float32)
@@ -96,9 +115,9 @@ def test_glb_holds_every_pose_in_y_up(tmp_path, with_scan):
     annotation = Dataset(DEMO).annotation(SCAN_ID)
     nodes = {n["name"]: n for n in gltf["nodes"]}
     assert "user_cube" not in nodes  # only what the add-on made is exported
-    assert ("scene_demo_00" in nodes) == with_scan
+    assert (SCAN_ID in nodes) == with_scan
     cad_nodes = [n for n in gltf["nodes"] if "scan2cad_key" in n.get("extras", {})]
-    assert len(cad_nodes) == 7 and len({n["mesh"] for n in cad_nodes}) == 5
+    assert len(cad_nodes) == N_MODELS and len({n["mesh"] for n in cad_nodes}) == N_MESHES
     for node, m in zip(sorted(cad_nodes, key=lambda n: n["extras"]["scan2cad_index"]), annotation.models):
         assert node["extras"]["scan2cad_key"] == m.key
         assert np.allclose(node_matrix(node), z_up_to_y_up(annotation.cad_to_scan(m)), atol=1e-5)
@@ -125,12 +144,17 @@ def _broken_dataset(tmp_path, damage):
     return copy
 
 
+def _annotated_model_dir(root, index):
+    m = DEMO_ANNOTATION.models[index]
+    return root / "shapenet" / m.catid / m.id_cad
+
+
 def _remove_a_model(root):
-    shutil.rmtree(next((root / "shapenet" / "02933112").iterdir()))
+    shutil.rmtree(_annotated_model_dir(root, -1))
 
 
 def _corrupt_a_model(root):
-    next((root / "shapenet" / "02747177").iterdir()).joinpath("models", "model_normalized.obj").write_text("v 1 2\nf 9 9 9\n")
+    (_annotated_model_dir(root, 0) / "models" / "model_normalized.obj").write_text("v 1 2\nf 9 9 9\n")
 
 
 def _corrupt_the_scan(root):
@@ -169,7 +193,7 @@ def test_unknown_scan_and_empty_export_are_reported(tmp_path):
 
 def test_operators_run_and_report_errors(tmp_path):
     assert bpy.ops.scan2cad.import_annotation(dataset_dir=str(DEMO), scan_id=SCAN_ID) == {"FINISHED"}
-    assert len(scene.cad_objects()) == 7 and len(scene.scan_objects()) == 1
+    assert len(scene.cad_objects()) == N_MODELS and len(scene.scan_objects()) == 1
     before = snapshot()
     with pytest.raises(RuntimeError, match="not annotated"):
         bpy.ops.scan2cad.import_annotation(dataset_dir=str(DEMO), scan_id="nope")
@@ -179,7 +203,7 @@ def test_operators_run_and_report_errors(tmp_path):
         bpy.ops.scan2cad.import_scan(filepath=str(tmp_path / "mm.ply"))
     assert snapshot() == before
     assert bpy.ops.scan2cad.export_scene(filepath=str(tmp_path / "out.glb"), with_scan=True) == {"FINISHED"}
-    assert len(read_glb(tmp_path / "out.glb")["nodes"]) == 8
+    assert len(read_glb(tmp_path / "out.glb")["nodes"]) == N_MODELS + 1
 
 
 def test_preview_renders_and_restores_the_scene(tmp_path):
@@ -205,8 +229,8 @@ def test_batch_script_writes_the_scene_and_fails_clearly(tmp_path):
                  "--png", str(tmp_path / "s.png"), "--blend", str(tmp_path / "s.blend"), "--size", "160x120"],
                 cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "placed 7 CAD models" in proc.stdout
-    assert len(read_glb(tmp_path / "s.glb")["nodes"]) == 7
+    assert f"placed {N_MODELS} CAD models" in proc.stdout
+    assert len(read_glb(tmp_path / "s.glb")["nodes"]) == N_MODELS
     assert (tmp_path / "s.png").stat().st_size > 1000 and (tmp_path / "s.blend").is_file()
     proc = _run([str(REPO / "batch.py"), "--data", str(DEMO), "--scan", "scene9999_00", "--glb", str(tmp_path / "t.glb")])
     assert proc.returncode == 2 and "error: scan 'scene9999_00' is not annotated" in proc.stderr
@@ -230,16 +254,16 @@ def test_batch_places_an_alignment_result(tmp_path):
 INSTALL = """
 import os, sys
 import bpy
-zip_path, demo = sys.argv[1], sys.argv[2]
+zip_path, demo, scan_id, n_models = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo='user_default', enable_on_install=True)
 modules = [a.module for a in bpy.context.preferences.addons]
 assert 'bl_ext.user_default.scan2cad' in modules, modules
 for op in ('import_scan', 'import_annotation', 'export_scene'):
     assert hasattr(bpy.ops.scan2cad, op), op
 assert hasattr(bpy.types, 'SCAN2CAD_PT_main')
-assert bpy.ops.scan2cad.import_annotation(dataset_dir=demo, scan_id='scene_demo_00') == {'FINISHED'}
+assert bpy.ops.scan2cad.import_annotation(dataset_dir=demo, scan_id=scan_id) == {'FINISHED'}
 placed = [o for o in bpy.data.objects if 'scan2cad_key' in o]
-assert len(placed) == 7, len(placed)
+assert len(placed) == n_models, len(placed)
 import bl_ext.user_default.scan2cad as installed
 print('INSTALLED', os.path.dirname(installed.__file__))
 """
@@ -251,7 +275,7 @@ def test_extension_zip_installs_with_blenders_installer(tmp_path):
     zip_path = build_extension(REPO, tmp_path / "dist")
     assert zip_path.name == "scan2cad-0.1.0.zip"
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "blender"))
-    proc = subprocess.run([sys.executable, "-c", INSTALL, str(zip_path), str(DEMO)], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", INSTALL, str(zip_path), str(DEMO), SCAN_ID, str(N_MODELS)], capture_output=True, text=True,
                           env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     installed = proc.stdout.split("INSTALLED")[1].strip()

@@ -31,7 +31,7 @@ def test_manifest_is_a_valid_extension_manifest():
 
 
 def test_package_core_and_model_import_without_blender():
-    modules = ["scan2cad", "scan2cad.cli", "scan2cad.model", "scan2cad.synth.demo", "scan2cad.blender.extension"]
+    modules = ["scan2cad", "scan2cad.cli", "scan2cad.model", "scan2cad.synth.dataset", "scan2cad.blender.extension"]
     modules += [f"scan2cad.core.{p.stem}" for p in sorted((REPO / "core").glob("*.py")) if p.stem != "__init__"]
     modules += [f"scan2cad.model.{p.stem}" for p in sorted((REPO / "model").glob("*.py")) if p.stem != "__init__"]
     code = BLOCK_BPY + "import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules) + \
@@ -50,7 +50,7 @@ def test_core_and_model_never_import_bpy():
             assert "import bpy" not in text and "from bpy" not in text and "mathutils" not in text, path
 
 
-@pytest.mark.parametrize("command", ["evaluate", "make-demo-data", "extension", "scene"])
+@pytest.mark.parametrize("command", ["evaluate", "synth", "extension", "scene"])
 def test_every_subcommand_explains_itself(command):
     proc = subprocess.run([sys.executable, "-m", "scan2cad", command, "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "usage: scan2cad " + command in proc.stdout
@@ -59,7 +59,7 @@ def test_every_subcommand_explains_itself(command):
 def test_console_script_lists_the_jobs():
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0
-    for command in ("evaluate", "scene", "make-demo-data", "extension"):
+    for command in ("evaluate", "scene", "synth", "extension"):
         assert command in proc.stdout
 
 
@@ -73,8 +73,8 @@ def test_demo_data_regenerates_identically(tmp_path):
     """The committed demo/ folder is what its documented command makes."""
     from scan2cad.synth.demo import make_demo_dataset
 
-    make_demo_dataset(tmp_path, seed=0)
+    make_demo_dataset(tmp_path)
     for path in sorted((REPO / "demo").rglob("*")):
-        if path.is_file():
+        if path.is_file() and path.name != "README.md":
             rel = path.relative_to(REPO / "demo")
             assert (tmp_path / rel).read_bytes() == path.read_bytes(), rel
