@@ -1,0 +1,287 @@
+"""The scan as a truncated signed distance field: 3 cm voxels, 15 cm truncation, with the
+voxels never observed kept apart (the pruning stage needs free and unknown space apart).
+
+Two sources:
+- a fused volume of the dataset (``.vox``, the release's format): used as it is;
+- any scan mesh (ScanNet, phone scanners, photogrammetry; holes, flipped normals and
+  all): looked at from virtual viewpoints inside the room, as a scanner would have, and
+  fused. Space between a viewpoint and the first surface it sees is observed free space;
+  a band behind each seen surface is observed inside; everything else is unknown. The
+  sign therefore comes from the side the surface was seen from, whatever way the mesh's
+  normals point. Distances near a surface are taken to its tangent plane.
+
+Cost of the mesh path: V viewpoints (at most 16, about one per 2.5 m^2 of floor), each
+rendered as a 6-face cube map of 192 x 192 pixels (Embree ray casting, V x 221k rays),
+and fused into the voxels each face's frustum reaches (about V x 3 x the grid size in
+voxel updates). It is linear in the grid size and in V.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .fusion import TRUNCATION, VOXEL, Camera, DepthRenderer
+from .meshes import MeshData, load_scan_mesh
+from .voxels import VoxelGrid, read_voxel_grid
+
+MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
+
+
+@dataclass
+class ScanSDF:
+    """``sdf[i, j, k]`` in metres, in [-truncation, truncation]; unknown voxels hold -truncation
+    (the release's convention) and are False in ``known``. ``grid2world`` maps an index to its
+    voxel centre in scan coordinates."""
+
+    sdf: np.ndarray
+    known: np.ndarray
+    grid2world: np.ndarray
+    voxel: float = VOXEL
+    truncation: float = TRUNCATION
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(d) for d in self.sdf.shape)
+
+    def world_to_grid(self, points: np.ndarray) -> np.ndarray:
+        """Continuous voxel coordinates of scan-frame points (N, 3)."""
+        inv = np.linalg.inv(self.grid2world)
+        return np.asarray(points, dtype=np.float64) @ inv[:3, :3].T + inv[:3, 3]
+
+    def grid_to_world(self, ijk: np.ndarray) -> np.ndarray:
+        return np.asarray(ijk, dtype=np.float64) @ self.grid2world[:3, :3].T + self.grid2world[:3, 3]
+
+    def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sdf, known) at the voxels nearest to the points; outside the grid: (-truncation, False)."""
+        ijk = np.round(self.world_to_grid(points)).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
+        values = np.full(len(ijk), -self.truncation, dtype=np.float32)
+        known = np.zeros(len(ijk), dtype=bool)
+        i, j, k = ijk[inside].T
+        values[inside] = self.sdf[i, j, k]
+        known[inside] = self.known[i, j, k]
+        return values, known
+
+    def surface_voxels(self, band: float | None = None) -> np.ndarray:
+        """(N, 3) indices of observed voxels within ``band`` (default: one voxel) of the surface."""
+        band = self.voxel if band is None else band
+        return np.argwhere(self.known & (np.abs(self.sdf) <= band))
+
+    def to_voxel_grid(self) -> VoxelGrid:
+        return VoxelGrid(np.where(self.known, self.sdf, -self.truncation).astype(np.float32), self.voxel, self.grid2world)
+
+
+def scan_sdf_from_grid(grid: VoxelGrid, truncation: float = TRUNCATION) -> ScanSDF:
+    """A release ``.vox`` grid: values at (or below) -truncation mark unknown space."""
+    data = np.asarray(grid.data, dtype=np.float32)
+    known = data > -truncation + 1e-5
+    return ScanSDF(np.clip(data, -truncation, truncation), known, np.asarray(grid.grid2world, dtype=np.float64),
+                   float(grid.res), truncation)
+
+
+# --------------------------------------------------------------------------- from a mesh
+def _sphere_directions(n: int) -> np.ndarray:
+    """Roughly even unit directions (a Fibonacci sphere)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    theta = np.pi * (1 + 5 ** 0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+
+
+def virtual_viewpoints(mesh, max_views: int = 16, spacing: float = 1.6, clearance: float = 0.35) -> np.ndarray:
+    """Where a scanner could have stood: points at eye height with room around them that are
+    enclosed by the scan (most directions hit a surface). Falls back to a ring around the mesh
+    for scans that enclose nothing (a single object, an open scene)."""
+    from scipy.spatial import cKDTree
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    v = np.asarray(mesh.vertices)
+    floor, top = np.percentile(v[:, 2], 2), np.percentile(v[:, 2], 98)
+    lo, hi = v.min(0), v.max(0)
+    height = float(np.clip(floor + 1.4, floor + 0.3, max(top - 0.2, floor + 0.3)))
+    xs = np.arange(lo[0] + spacing / 2, hi[0], spacing)
+    ys = np.arange(lo[1] + spacing / 2, hi[1], spacing)
+    candidates = np.array([[x, y, height] for x in xs for y in ys]) if len(xs) and len(ys) else np.zeros((0, 3))
+    picked = np.zeros((0, 3))
+    if len(candidates):
+        step = max(1, len(v) // 200_000)
+        far_enough = cKDTree(v[::step]).query(candidates, k=1)[0] > clearance
+        candidates = candidates[far_enough]
+    if len(candidates):
+        dirs = _sphere_directions(32)
+        origins = np.repeat(candidates, len(dirs), axis=0)
+        rays = np.tile(dirs, (len(candidates), 1))
+        hit = RayMeshIntersector(mesh).intersects_any(origins, rays).reshape(len(candidates), len(dirs))
+        enclosed = hit.mean(1) >= 0.6
+        picked = candidates[enclosed]
+    if len(picked) > max_views:  # spread them out: farthest-point sampling
+        chosen = [0]
+        dist = np.linalg.norm(picked - picked[0], axis=1)
+        while len(chosen) < max_views:
+            chosen.append(int(np.argmax(dist)))
+            dist = np.minimum(dist, np.linalg.norm(picked - picked[chosen[-1]], axis=1))
+        picked = picked[chosen]
+    if len(picked) < 2:
+        centre = (lo + hi) / 2
+        radius = 0.6 * np.linalg.norm(hi - lo) + 0.5
+        a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        picked = np.stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a),
+                           np.full_like(a, centre[2] + 0.3 * (hi[2] - lo[2]))], 1)
+    return picked
+
+
+# Camera-to-world rotations (columns: right, down, forward) of a cube map's faces, in the
+# order +X, -X, +Y, -Y, +Z, -Z of the forward axis (face index = 2 * axis + negative).
+_CUBE_FACES = [
+    np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64),
+    np.array([[0, 0, -1], [1, 0, 0], [0, -1, 0]], dtype=np.float64),
+    np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float64),
+    np.array([[-1, 0, 0], [0, 0, -1], [0, -1, 0]], dtype=np.float64),
+    np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64),
+    np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], dtype=np.float64),
+]
+
+
+def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float = TRUNCATION,
+                       viewpoints: np.ndarray | None = None, resolution: int = 192,
+                       coarse_factor: int = 4) -> ScanSDF:
+    """Voxelise a scan mesh (scan coordinates, metres) as seen from virtual viewpoints.
+
+    Voxels within the truncation band of the surface are observed one by one; the rest of
+    space, which is either free or unknown as a whole, is observed on a grid ``coarse_factor``
+    times coarser and inherited, which keeps the cost near that of the band alone.
+    """
+    import trimesh
+
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    views = virtual_viewpoints(tm) if viewpoints is None else np.asarray(viewpoints, dtype=np.float64)
+    # A slightly wider than 90 degree cube map leaves no seams between its faces.
+    camera = Camera(width=resolution, height=resolution, fov_x_deg=92.0, min_range=0.05,
+                    max_range=float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) + 1.0)
+    renderer = DepthRenderer(tm, camera)
+    cube_maps = [[renderer.depth_and_normals(R, eye) for R in _CUBE_FACES] for eye in views]
+
+    margin = truncation + 2 * voxel
+    lo = np.asarray(mesh.vertices).min(0) - margin
+    shape = tuple(np.ceil((np.asarray(mesh.vertices).max(0) + margin - lo) / voxel).astype(int))
+    grid2world = np.diag([voxel, voxel, voxel, 1.0])
+    grid2world[:3, 3] = lo + voxel / 2
+
+    samples = _surface_samples(tm)
+    band = _near_surface(samples, grid2world, shape, truncation / voxel + 1.5)
+    band_ijk = np.argwhere(band)
+    band_known, band_free = _observe(band_ijk @ grid2world[:3, :3].T + grid2world[:3, 3], views, cube_maps,
+                                     camera, truncation)
+    # Far from every surface a voxel is free or unknown like its whole neighbourhood.
+    coarse_shape = tuple(-(-n // coarse_factor) for n in shape)
+    coarse_ijk = np.indices(coarse_shape).reshape(3, -1).T
+    centres = (coarse_ijk * coarse_factor + (coarse_factor - 1) / 2) * voxel + grid2world[:3, 3]
+    coarse_known, coarse_free = _observe(centres, views, cube_maps, camera, truncation)
+    up = tuple(slice(0, n) for n in shape)
+    expand = lambda a: a.reshape(coarse_shape).repeat(coarse_factor, 0).repeat(coarse_factor, 1).repeat(coarse_factor, 2)[up]
+    known = expand(coarse_known & coarse_free)
+    sdf = np.where(known, truncation, -truncation).astype(np.float32)
+    known[band] = band_known
+    # The sign: a voxel some view saw in front of a surface is free space (a ray went through
+    # it); one only ever seen behind a surface is inside. The magnitude is the Euclidean
+    # distance to the mesh, not a view-dependent projective one.
+    distance = _distance_to_surface(samples, grid2world, band_ijk, truncation)
+    # A known voxel stays above -truncation, which the release's files reserve for unknown space.
+    sdf[band] = np.where(band_free, distance, np.maximum(-distance, -truncation + 1e-4))
+    sdf[~known] = -truncation
+    return ScanSDF(sdf, known, grid2world, voxel, truncation)
+
+
+def _observe(points: np.ndarray, views: np.ndarray, cube_maps, camera: Camera, truncation: float):
+    """(observed, seen free) for each point, from every viewpoint's cube map.
+
+    A point is seen free when it lies in front of the surface its pixel sees, and observed
+    when it also may lie up to the truncation behind it. Where the ray and the seen
+    surface's tangent plane disagree about the side, the point is beside a silhouette and
+    nothing is concluded from that view."""
+    points = np.asarray(points, dtype=np.float32)
+    observed = np.zeros(len(points), dtype=bool)
+    free = np.zeros(len(points), dtype=bool)
+    f, c = np.float32(camera.focal), np.float32(camera.width / 2)
+    for eye, faces in zip(views, cube_maps):
+        rel = points - eye.astype(np.float32)
+        a = np.abs(rel)
+        axis = np.argmax(a, axis=1)
+        face = 2 * axis + (np.take_along_axis(rel, axis[:, None], 1)[:, 0] < 0)
+        for k, (R, (depth, normals)) in enumerate(zip(_CUBE_FACES, faces)):
+            idx = np.flatnonzero(face == k)
+            if len(idx) == 0:
+                continue
+            cam = rel[idx] @ R.astype(np.float32)
+            z = cam[:, 2]
+            u = np.clip((cam[:, 0] / z * f + c).astype(np.int32), 0, camera.width - 1)
+            v = np.clip((cam[:, 1] / z * f + c).astype(np.int32), 0, camera.height - 1)
+            d = depth[v, u].astype(np.float32)
+            n = normals[v, u].astype(np.float32)
+            projective = d - z
+            hx, hy = (u + 0.5 - c) / f * d, (v + 0.5 - c) / f * d
+            plane = (cam[:, 0] - hx) * n[:, 0] + (cam[:, 1] - hy) * n[:, 1] + (z - d) * n[:, 2]
+            agree = (np.sign(plane) == np.sign(projective)) | (np.abs(projective) > truncation)
+            seen = (d > 0) & (projective > -truncation) & agree
+            observed[idx[seen]] = True
+            free[idx[seen & (projective > 0)]] = True
+            # A ray that hit nothing within range saw free space all along it.
+            nothing = (d == 0) & (z < camera.max_range)
+            observed[idx[nothing]] = True
+            free[idx[nothing]] = True
+    return observed, free
+
+
+def _surface_samples(mesh, spacing: float = 0.01) -> np.ndarray:
+    """Dense points on the mesh, about ``spacing`` apart (distances through them err by about spacing / 2)."""
+    import trimesh
+
+    count = int(np.clip(mesh.area / spacing ** 2, 10_000, 6_000_000))
+    return np.vstack([np.asarray(mesh.vertices), trimesh.sample.sample_surface(mesh, count, seed=0)[0]])
+
+
+def _near_surface(samples: np.ndarray, grid2world: np.ndarray, shape, radius_voxels: float) -> np.ndarray:
+    """Voxels within ``radius_voxels`` of a voxel holding surface: a Euclidean distance transform."""
+    from scipy.ndimage import distance_transform_edt
+
+    ijk = np.round((samples - grid2world[:3, 3]) / np.diag(grid2world)[:3]).astype(np.int64)
+    ijk = ijk[np.all((ijk >= 0) & (ijk < np.array(shape)), axis=1)]
+    free = np.ones(shape, dtype=bool)
+    free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
+    return distance_transform_edt(free) <= radius_voxels
+
+
+def _distance_to_surface(samples: np.ndarray, grid2world: np.ndarray, ijk: np.ndarray,
+                         truncation: float) -> np.ndarray:
+    """Distances (m, capped at the truncation) from voxel centres to the nearest surface sample."""
+    from scipy.spatial import cKDTree
+
+    if len(ijk) == 0:
+        return np.zeros(0, dtype=np.float32)
+    centres = ijk @ grid2world[:3, :3].T + grid2world[:3, 3]
+    dist, _ = cKDTree(samples).query(centres, k=1, distance_upper_bound=truncation, workers=-1)
+    return np.minimum(dist, truncation).astype(np.float32)
+
+
+def scan_vox_path(scans_root: str | Path, id_scan: str) -> Path:
+    """Where a dataset keeps a scan's fused volume: ``<scans>/<id>/<id>.vox``."""
+    return Path(scans_root) / id_scan / f"{id_scan}.vox"
+
+
+def load_dataset_scan_sdf(dataset, id_scan: str) -> ScanSDF:
+    """A dataset scan's SDF: its fused volume when the dataset has one, else from its mesh."""
+    vox = scan_vox_path(dataset.scans_root, id_scan)
+    return scan_sdf_from_grid(read_voxel_grid(vox)) if vox.is_file() else load_scan_sdf(dataset.scan_mesh_path(id_scan))
+
+
+def load_scan_sdf(path: str | Path, voxel: float = VOXEL) -> ScanSDF:
+    """A scan SDF from a release voxel file (.vox) or from a scan mesh (.ply/.obj/.glb)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in (".vox", ".vox2", ".sdf"):
+        return scan_sdf_from_grid(read_voxel_grid(path))
+    if suffix in MESH_SUFFIXES:
+        return scan_sdf_from_mesh(load_scan_mesh(path), voxel)
+    raise ValueError(f"{path}: not a scan SDF or mesh (use .vox, .ply, .obj or .glb)")
