@@ -1,0 +1,289 @@
+"""Training samples for the correspondence network (paper section 5.3).
+
+Each sample pairs a point of a scan with a CAD model:
+- scan: the 63^3 SDF crop centred on the point, padded to 64^3 (values in metres);
+- cad: the model's 32^3 distance field;
+- heatmap: over the CAD grid, a Gaussian (sigma 2 voxels) at the corresponding CAD point
+  and at each of its symmetry-equivalent copies (zero for negatives);
+- scale: the model's ground-truth per-axis scale (masked for negatives);
+- label: 1 when the point lies on an object of the model's class, else 0.
+
+Positives come from the annotated keypoint pairs and, augmented, from random points of
+the CAD surface mapped into the scan by the ground-truth pose (kept when within 3 cm of
+the observed scan surface). Negatives come from random scan surface voxels with random
+CAD models, and from annotated keypoints with models of another class; positives to
+negatives are 1 : 2.
+
+Storage: one compressed shard per scan (``<id_scan>.npz``: crops quantised to int8 in
+units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the distance
+fields of every model the shards refer to, so a DF is stored once, not per sample.
+:func:`iterate_samples` streams them back as float arrays.
+"""
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.cad_df import DF_DIM, cad_to_df_grid, cached_distance_field
+from ..core.categories import benchmark_class
+from ..core.datasets import Dataset
+from ..core.fileio import atomic_output, write_json
+from ..core.geometry import symmetry_order, transform_points
+from ..core.meshes import cad_box, load_cad_mesh
+from ..core.progress import Progress
+from ..core.scan_sdf import ScanSDF, load_dataset_scan_sdf
+
+CROP = 63
+PADDED = 64
+HEATMAP_SIGMA = 2.0
+QUANT = 127.0
+KINDS = ("annotated", "augmented", "random_negative", "other_class_negative")
+
+
+@dataclass
+class SampleSettings:
+    augment: int = 4            # augmented positives per annotated keypoint (the paper used 10)
+    max_surface_distance: float = 0.03
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- pieces
+def scan_crop(scan: ScanSDF, centre: np.ndarray) -> np.ndarray:
+    """(64, 64, 64) float32: the 63^3 SDF window centred on the voxel nearest ``centre``, one
+    unknown plane added at the high end of each axis; space outside the scan is unknown."""
+    c = np.round(scan.world_to_grid(np.asarray(centre, dtype=np.float64)[None])[0]).astype(int)
+    out = np.full((PADDED,) * 3, -scan.truncation, dtype=np.float32)
+    lo = c - CROP // 2
+    src = [slice(max(lo[a], 0), min(lo[a] + CROP, scan.shape[a])) for a in range(3)]
+    dst = [slice(s.start - lo[a], s.stop - lo[a]) for a, s in enumerate(src)]
+    if all(s.stop > s.start for s in src):
+        out[tuple(dst)] = scan.sdf[tuple(src)]
+    return out
+
+
+def symmetric_copies(point_cad: np.ndarray, sym: str, centre_cad: np.ndarray) -> np.ndarray:
+    """(m, 3) the point turned about the vertical axis through the CAD box centre by 2 pi i / m."""
+    m = symmetry_order(sym)
+    angles = 2 * np.pi * np.arange(m) / m
+    x, z = point_cad[0] - centre_cad[0], point_cad[2] - centre_cad[2]
+    c, s = np.cos(angles), np.sin(angles)
+    return np.stack([c * x + s * z + centre_cad[0], np.full(m, point_cad[1]), -s * x + c * z + centre_cad[2]], 1)
+
+
+_GRID = np.indices((DF_DIM,) * 3).astype(np.float32)
+
+
+def heatmap_target(point_cad: np.ndarray, sym: str, centre_cad: np.ndarray, sigma: float = HEATMAP_SIGMA) -> np.ndarray:
+    """(32, 32, 32) float32 in [0, 1]: Gaussians at the point and its symmetric copies in the DF grid."""
+    heat = np.zeros((DF_DIM,) * 3, dtype=np.float32)
+    for p in cad_to_df_grid(symmetric_copies(point_cad, sym, centre_cad)):
+        d2 = sum((_GRID[a] - np.float32(p[a])) ** 2 for a in range(3))
+        np.maximum(heat, np.exp(-d2 / np.float32(2 * sigma * sigma)), out=heat)
+    return heat
+
+
+def quantise(crop: np.ndarray, truncation: float) -> np.ndarray:
+    return np.round(np.clip(crop / truncation, -1, 1) * QUANT).astype(np.int8)
+
+
+def dequantise(codes: np.ndarray, truncation: float) -> np.ndarray:
+    return codes.astype(np.float32) * np.float32(truncation / QUANT)
+
+
+# --------------------------------------------------------------------------- one scan
+@dataclass
+class CadInfo:
+    key: str
+    catid: str
+    sym: str
+    centre: np.ndarray
+    surface: np.ndarray   # (K, 3) surface samples in the raw CAD frame
+
+
+def _scan_samples(dataset_root: str, id_scan: str, cads: dict[str, CadInfo], pool_keys: list[str],
+                  settings: SampleSettings, index: int) -> dict:
+    """Every sample of one scan, as arrays."""
+    data = Dataset(dataset_root)
+    annotation = data.annotation(id_scan)
+    scan = load_dataset_scan_sdf(data, id_scan)
+    rng = np.random.default_rng([settings.seed, index])
+    rows = []  # (centre, key, kp_cad or None, scale or None, label, kind)
+
+    for m in annotation.models:
+        cad = cads[m.key]
+        M = annotation.cad_to_scan(m)
+        to_cad = np.linalg.inv(M)
+        scale = np.linalg.norm(M[:3, :3], axis=0)
+        kp_scan, kp_cad_scan = annotation.keypoints_in_scan(m)
+        for ps, pc in zip(kp_scan, kp_cad_scan):
+            rows.append((ps, m.key, transform_points(to_cad, pc[None])[0], scale, 1, 0))
+        # Augmented positives: CAD surface points that land on the observed scan surface.
+        wanted = settings.augment * len(kp_scan)
+        if wanted:
+            cand = cad.surface[rng.choice(len(cad.surface), size=min(len(cad.surface), 8 * wanted), replace=False)]
+            in_scan = transform_points(M, cand)
+            value, known = scan.sample(in_scan)
+            ok = np.flatnonzero(known & (np.abs(value) <= settings.max_surface_distance))[:wanted]
+            rows += [(in_scan[i], m.key, cand[i], scale, 1, 1) for i in ok]
+    n_pos = len(rows)
+    surface = scan.surface_voxels()
+    annotated_points = [(ps, m.catid) for m in annotation.models for ps in annotation.keypoints_in_scan(m)[0]]
+    # Negatives (1): random observed surface voxels with random CAD models.
+    if len(surface) and pool_keys:
+        for i in rng.choice(len(surface), size=n_pos, replace=len(surface) < n_pos):
+            rows.append((scan.grid_to_world(surface[i][None])[0], pool_keys[rng.integers(len(pool_keys))], None, None, 0, 2))
+    # Negatives (2): annotated keypoints with a model of another class.
+    if annotated_points:
+        for _ in range(n_pos):
+            point, catid = annotated_points[rng.integers(len(annotated_points))]
+            others = [k for k in pool_keys if benchmark_class(cads[k].catid) != benchmark_class(catid)]
+            if others:
+                rows.append((point, others[rng.integers(len(others))], None, None, 0, 3))
+
+    n = len(rows)
+    crops = np.empty((n, PADDED, PADDED, PADDED), dtype=np.int8)
+    for i, row in enumerate(rows):
+        crops[i] = quantise(scan_crop(scan, row[0]), scan.truncation)
+    nan3 = np.full(3, np.nan)
+    return {
+        "crops": crops,
+        "centre": np.array([r[0] for r in rows], dtype=np.float32).reshape(n, 3),
+        "cad_key": np.array([r[1] for r in rows]),
+        "kp_cad": np.array([r[2] if r[2] is not None else nan3 for r in rows], dtype=np.float32).reshape(n, 3),
+        "scale": np.array([r[3] if r[3] is not None else nan3 for r in rows], dtype=np.float32).reshape(n, 3),
+        "label": np.array([r[4] for r in rows], dtype=np.int8),
+        "kind": np.array([r[5] for r in rows], dtype=np.int8),
+        "truncation": np.float32(scan.truncation),
+    }
+
+
+_WORKER: dict = {}
+
+
+def _init(cads, pool_keys, settings):
+    _WORKER.update(cads=cads, pool_keys=pool_keys, settings=settings)
+
+
+def _write_scan(dataset_root: str, out: str, id_scan: str, index: int) -> dict:
+    started = time.perf_counter()
+    arrays = _scan_samples(dataset_root, id_scan, _WORKER["cads"], _WORKER["pool_keys"], _WORKER["settings"], index)
+    path = Path(out) / f"{id_scan}.npz"
+    with atomic_output(path, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    return {"id_scan": id_scan, "samples": int(len(arrays["label"])), "bytes": path.stat().st_size,
+            "kinds": np.bincount(arrays["kind"], minlength=len(KINDS)).tolist(),
+            "seconds": time.perf_counter() - started}
+
+
+# --------------------------------------------------------------------------- the set
+def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str], settings: SampleSettings = SampleSettings(),
+                 workers: int | None = None, progress: bool = True, cache_dir: str | Path | None = None) -> dict:
+    """Write one shard per scan and ``cads.npz``; returns the report (also ``report.json``)."""
+    import trimesh
+
+    started = time.perf_counter()
+    data = Dataset(dataset_root)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    annotations = data.annotations()
+    missing = [i for i in scan_ids if i not in annotations]
+    if missing:
+        raise KeyError(f"scans not annotated in {data.annotations_path}: {', '.join(missing[:5])}")
+    # The CAD pool: the models of these scans plus the rest of the library in the same split,
+    # so negatives also meet models that appear in no scan.
+    library = data.library()
+    used = {m.key for i in scan_ids for m in annotations[i].models}
+    info = _library_info(data)
+    splits = {info[k][0] for k in used if k in info}
+    pool = sorted(used | {e.key for e in library.entries() if e.key in info and info[e.key][0] in splits})
+    sym_of = {k: v[1] for k, v in info.items()} | {m.key: m.sym for s in annotations.values() for m in s.models}
+    cads, dfs = {}, []
+    for key in pool:
+        catid, id_cad = key.split("_", 1)
+        path = library.get(catid, id_cad).path
+        mesh = load_cad_mesh(path)
+        centre, _ = cad_box(mesh.vertices)
+        surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
+        cads[key] = CadInfo(key, catid, sym_of.get(key, "__SYM_NONE"), centre, surface)
+        dfs.append(cached_distance_field(path, cache_dir))
+    with atomic_output(out / "cads.npz", "wb") as f:
+        np.savez_compressed(f, keys=np.array(pool), dfs=np.stack(dfs).astype(np.float16),
+                            syms=np.array([cads[k].sym for k in pool]),
+                            centres=np.stack([cads[k].centre for k in pool]).astype(np.float32))
+
+    bar = Progress(len(scan_ids), "samples") if progress else None
+    results = []
+    workers = max(1, min(workers or os.cpu_count() or 1, len(scan_ids)))
+    if workers == 1:
+        _init(cads, pool, settings)
+        for i, id_scan in enumerate(scan_ids):
+            results.append(_write_scan(str(dataset_root), str(out), id_scan, i))
+            if bar:
+                bar.update(note=f"{id_scan}: {results[-1]['samples']} samples")
+    else:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(cads, pool, settings)) as ex:
+            futures = [ex.submit(_write_scan, str(dataset_root), str(out), s, i) for i, s in enumerate(scan_ids)]
+            for f in futures:
+                results.append(f.result())
+                if bar:
+                    bar.update(note=f"{results[-1]['id_scan']}: {results[-1]['samples']} samples")
+    seconds = time.perf_counter() - started
+    total = sum(r["samples"] for r in results)
+    report = {"scans": len(scan_ids), "samples": total, "cad_models": len(pool),
+              "by_kind": {k: int(sum(r["kinds"][i] for r in results)) for i, k in enumerate(KINDS)},
+              "bytes_per_sample": sum(r["bytes"] for r in results) / max(total, 1),
+              "cads_bytes": (out / "cads.npz").stat().st_size,
+              "seconds": seconds, "samples_per_second": total / seconds, "workers": workers,
+              "settings": settings.__dict__, "shards": results}
+    write_json(out / "report.json", report, indent=1)
+    return report
+
+
+def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
+    """Model key -> (split, symmetry) from a synthetic dataset's library.json, when it has one."""
+    import json
+
+    path = data.root / "library.json"
+    if not path.is_file():
+        return {}
+    return {f"{r['catid_cad']}_{r['id_cad']}": (r["split"], r["sym"]) for r in json.loads(path.read_text())}
+
+
+# --------------------------------------------------------------------------- streaming
+def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,
+                    kinds: tuple[int, ...] | None = None):
+    """Stream samples as dicts of float arrays: scan (64^3, metres), cad (32^3, voxel units),
+    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time and mixed."""
+    folder = Path(folder)
+    with np.load(folder / "cads.npz") as c:
+        keys = list(c["keys"])
+        dfs, syms, centres = c["dfs"].astype(np.float32), list(c["syms"]), c["centres"]
+    index = {k: i for i, k in enumerate(keys)}
+    shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
+    rng = np.random.default_rng(seed)
+    if shuffle:
+        shards = [shards[i] for i in rng.permutation(len(shards))]
+    for start in range(0, len(shards), buffer_shards):
+        loaded = []
+        for path in shards[start:start + buffer_shards]:
+            with np.load(path) as z:
+                loaded.append({k: z[k] for k in z.files})
+        order = [(s, i) for s, d in enumerate(loaded) for i in range(len(d["label"]))]
+        if shuffle:
+            order = [order[j] for j in rng.permutation(len(order))]
+        for s, i in order:
+            d = loaded[s]
+            if kinds is not None and int(d["kind"][i]) not in kinds:
+                continue
+            c = index[str(d["cad_key"][i])]
+            label = int(d["label"][i])
+            heat = (heatmap_target(d["kp_cad"][i].astype(np.float64), syms[c], centres[c]) if label
+                    else np.zeros((DF_DIM,) * 3, dtype=np.float32))
+            yield {"scan": dequantise(d["crops"][i], float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
+                   "scale": np.nan_to_num(d["scale"][i]), "label": label, "kind": int(d["kind"][i]),
+                   "cad_key": keys[c]}
