@@ -43,6 +43,62 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_keypoints(args) -> int:
+    from .core.datasets import Dataset
+    from .core.fileio import write_json
+    from .core.keypoint_report import keypoint_report, tuning_grid
+    from .core.keypoints import HarrisSettings
+
+    data = Dataset(args.data)
+    ids = _split_ids(data, args.split)[: args.scenes] if args.scenes else _split_ids(data, args.split)
+    rows = keypoint_report(data, ids, tuning_grid() if args.tune else [HarrisSettings()])
+    rows.sort(key=lambda r: -r["objects_with_4_or_more"])
+    for r in rows:
+        st = r["settings"]
+        print(f"sigma {st['sigma']:.1f} k {st['k']:.3f} threshold {st['relative_threshold']:.3f} "
+              f"spacing {st['min_spacing']:.2f}: "
+              f"{r['keypoints_per_scene_median']:.0f} keypoints per scene, {100 * r['objects_with_4_or_more']:.1f} % "
+              f"of {r['objects']} objects with >= 4, {100 * r['keypoints_on_objects_share']:.0f} % on objects, "
+              f"{r['seconds_per_scene_median']:.2f} s per scene")
+    if args.out:
+        write_json(args.out, {"data": str(args.data), "split": args.split, "scans": ids, "results": rows}, indent=1)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_samples(args) -> int:
+    from .core.datasets import Dataset
+    from .model.samples import SampleSettings, make_samples
+
+    data = Dataset(args.data)
+    ids = _split_ids(data, args.split)
+    ids = ids[: args.scenes] if args.scenes else ids
+    report = make_samples(args.data, args.out, ids, SampleSettings(augment=args.augment, seed=args.seed),
+                          workers=args.workers)
+    kinds = ", ".join(f"{v} {k}" for k, v in report["by_kind"].items())
+    print(f"wrote {report['samples']} samples of {report['scans']} scans to {args.out} ({kinds}); "
+          f"{report['bytes_per_sample'] / 1024:.1f} KiB per sample, {report['samples_per_second']:.1f} samples/s")
+    return 0
+
+
+def _cmd_bench_stages(args) -> int:
+    from .bench.stages import run
+
+    report = run(Path(args.out), repeats=args.repeats, cad_models=args.cad_models)
+    print((Path(args.out) / "stages.md").read_text())
+    print(f"machine: {report['machine']}; report: {Path(args.out) / 'stages.json'}")
+    return 0
+
+
+def _split_ids(data, split: str | None) -> list[str]:
+    if not split:
+        return list(data.annotations())
+    path = data.root / "splits" / f"{split}.txt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no split list (the dataset has splits/train.txt, val.txt, test.txt?)")
+    return path.read_text().split()
+
+
 def _cmd_extension(args) -> int:
     from .blender.extension import build_extension
 
@@ -92,6 +148,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace whatever is in --out")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("keypoints", help="Harris 3D keypoints of a dataset's scans: counts and object coverage",
+                       description="Detect Harris 3D keypoints on each scan SDF (the dataset's .vox, or voxelised from "
+                                   "its mesh) and report keypoints per scene and the share of annotated objects with at "
+                                   "least 4 keypoints on them; --tune tries a grid of detector settings.")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--split", help="train, val or test (default: every annotated scan)")
+    p.add_argument("--scenes", type=int, help="use only the first N scans")
+    p.add_argument("--tune", action="store_true", help="try a grid of settings and rank them")
+    p.add_argument("--out", help="write the figures to this JSON file")
+    p.set_defaults(func=_cmd_keypoints)
+
+    p = sub.add_parser("samples", help="training samples for the correspondence network, in shards",
+                       description="Positive (annotated and augmented keypoint pairs) and negative (random scan points, "
+                                   "other-class models) samples, 1:2, each a 63^3 scan SDF crop padded to 64^3, a CAD "
+                                   "distance field, a heatmap target and a scale; one compressed shard per scan.")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="output folder for the shards")
+    p.add_argument("--split", default="train", help="train, val or test (default train)")
+    p.add_argument("--scenes", type=int, help="use only the first N scans of the split")
+    p.add_argument("--augment", type=int, default=4, help="augmented positives per annotated keypoint (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
+    p.set_defaults(func=_cmd_samples)
+
+    p = sub.add_parser("bench-stages", help="benchmark voxelisation, CAD distance fields and keypoints",
+                       description="Time and peak memory of voxelising a simulated 10 m x 10 m x 3 m scan mesh, of "
+                                   "32^3 CAD distance fields, and of Harris keypoints; writes stages.json and stages.md.")
+    p.add_argument("--out", required=True, help="report folder (the generated scan is kept there and reused)")
+    p.add_argument("--repeats", type=int, default=3, help="voxelisation runs (default 3)")
+    p.add_argument("--cad-models", type=int, default=100, help="CAD models to voxelise (default 100)")
+    p.set_defaults(func=_cmd_bench_stages)
 
     p = sub.add_parser("extension", help="build the installable Blender extension zip",
                        description="Write dist/scan2cad-<version>.zip, installable with Blender's "

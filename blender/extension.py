@@ -10,7 +10,7 @@ import tomllib
 import zipfile
 from pathlib import Path
 
-PACKAGES = ("core", "model", "operators", "panels", "blender", "synth")
+PACKAGES = ("core", "model", "operators", "panels", "blender", "synth", "bench")
 TOP_FILES = ("__init__.py", "__main__.py", "cli.py", "batch.py", "blender_manifest.toml", "LICENSE")
 DATA_SUFFIXES = (".py", ".pt", ".json")
 

@@ -1,0 +1,1 @@
+"""Benchmarks: commands that measure speed, memory and accuracy and write a report."""
