@@ -462,14 +462,14 @@ FAMILY_BY_NAME = {f.name: f for f in FAMILIES}
 
 # --------------------------------------------------------------------------- normalising and symmetry
 def normalise(mesh: trimesh.Trimesh, rng) -> trimesh.Trimesh:
-    """ShapeNet v2 frame: diagonal 1, and the origin where a modeller might have left it
-    (on the floor below the centre, or at the centre, or a little off), not the box centre."""
+    """ShapeNet v2 frame: diagonal 1, the origin where a modeller might have left it (off the
+    box centre, mostly along the height), the model still inside the unit box [-0.5, 0.5]^3
+    that the distance fields cover."""
     lo, hi = mesh.bounds
     mesh.apply_translation(-(lo + hi) / 2)
     mesh.apply_scale(1.0 / np.linalg.norm(hi - lo))
-    half = (mesh.bounds[1] - mesh.bounds[0]) / 2
-    offset = np.array([rng.uniform(-0.2, 0.2) * half[0], rng.uniform(-0.9, 0.6) * half[1], rng.uniform(-0.2, 0.2) * half[2]])
-    mesh.apply_translation(offset)
+    room = 0.5 - (mesh.bounds[1] - mesh.bounds[0]) / 2  # how far the box may move and stay inside
+    mesh.apply_translation(room * rng.uniform([-0.3, -0.9, -0.3], [0.3, 0.9, 0.3]))
     return mesh
 
 
