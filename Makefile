@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT := out/demo
 
-.PHONY: demo test extension clean
+.PHONY: demo test extension weights clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "Python 3.11 is needed (the bpy module exists only for it): make PYTHON=python3.11 ...")'
@@ -29,6 +29,18 @@ extension: $(STAMP)
 	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d build/wheels \
 		"trimesh==$$($(BIN)/python -c 'import trimesh; print(trimesh.__version__)')"
 	$(BIN)/scan2cad extension --out dist --wheels build/wheels
+
+# The shipped network weights (model/weights/), from nothing, in about an hour on 2 cores:
+# a 40-scene synthetic dataset (CAD library seed 1), its training and validation samples,
+# and a training run of 4000 steps (about 45 minutes). See model/README.md for the figures of the shipped run.
+WEIGHTS_WORK ?= build/weights
+weights: $(STAMP)
+	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 40 --seed 1 --no-vox
+	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
+	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/val_samples --split val
+	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
+		--out $(WEIGHTS_WORK)/run --config small --steps 4000 --validate-every 1000
+	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run/weights.pt model/weights/scan2cad_small.pt
 
 clean:
 	rm -rf out dist build .pytest_cache

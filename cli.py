@@ -90,6 +90,40 @@ def _cmd_bench_stages(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    import torch
+
+    from .model.train import TrainSettings, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = TrainSettings(config=args.config, steps=args.steps, batch=args.batch, lr=args.lr, optimizer=args.optimizer,
+                             seed=args.seed, pretrain_steps=args.pretrain_steps, freeze_pretrained=args.freeze_pretrained,
+                             symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
+                             validate_every=args.validate_every, max_minutes=args.max_minutes)
+    info = train(args.data, args.out, settings, val_samples=args.val)
+    print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
+          f"curves: {Path(args.out) / 'curves.png'}")
+    return 0
+
+
+def _cmd_eval_correspondences(args) -> int:
+    from .core.fileio import write_json
+    from .model.evaluate import evaluate_correspondences, validation_samples
+
+    if not args.samples and not args.data:
+        raise ValueError("give --data DATASET (validation samples are built from it) or --samples FOLDER")
+    folder = args.samples or validation_samples(args.data, args.split)
+    figures = evaluate_correspondences(folder, args.weights, limit=args.limit)
+    print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} %, "
+          f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %), "
+          f"scale error {figures['scale_error_percent']:.1f} %")
+    if args.json:
+        write_json(args.json, figures, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _split_ids(data, split: str | None) -> list[str]:
     if not split:
         return list(data.annotations())
@@ -172,6 +206,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     p.set_defaults(func=_cmd_samples)
+
+    p = sub.add_parser("train", help="train the correspondence network on sample shards",
+                       description="Train the 3D CNN (heatmap, compatibility, scale) on shards of 'scan2cad samples'. "
+                                   "Shows progress, checkpoints, resumes when rerun with the same --out, logs losses and "
+                                   "validation figures as CSV and plots them (curves.png).")
+    p.add_argument("--data", required=True, help="training samples folder")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, logs, weights.pt)")
+    p.add_argument("--val", help="validation samples folder (figures every --validate-every steps)")
+    p.add_argument("--config", default="small", help="network size: small (default) or paper")
+    p.add_argument("--steps", type=int, default=3000, help="training steps (default 3000)")
+    p.add_argument("--batch", type=int, default=16, help="batch size (default 16)")
+    p.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (default 1e-3)")
+    p.add_argument("--optimizer", default="adamw", help="adamw (default) or sgd (the paper's, momentum 0.9)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--pretrain-steps", type=int, default=300, help="CAD auto-encoder pre-training steps (0: none)")
+    p.add_argument("--freeze-pretrained", action="store_true", help="freeze the pre-trained CAD encoder blocks")
+    p.add_argument("--no-symmetry", action="store_true", help="ablation: targets without symmetric copies")
+    p.add_argument("--no-compat", action="store_true", help="ablation: no compatibility loss")
+    p.add_argument("--no-scale", action="store_true", help="ablation: no scale loss")
+    p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
+    p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval-correspondences", help="heatmap F1, compatibility AP and scale error (paper Table 1)",
+                       description="Evaluate network weights (default: the shipped ones) on validation samples built "
+                                   "from a dataset's split (cached beside it) or given as a samples folder.")
+    p.add_argument("--data", help="dataset folder (its validation samples are built once and cached)")
+    p.add_argument("--samples", help="a samples folder instead of --data")
+    p.add_argument("--split", default="val", help="split of --data to evaluate on (default val)")
+    p.add_argument("--weights", help="weights file (default: model/weights/ shipped ones)")
+    p.add_argument("--limit", type=int, help="evaluate only the first N samples")
+    p.add_argument("--json", help="write the figures (and the PR curve) to this JSON file")
+    p.set_defaults(func=_cmd_eval_correspondences)
 
     p = sub.add_parser("bench-stages", help="benchmark voxelisation, CAD distance fields and keypoints",
                        description="Time and peak memory of voxelising a simulated 10 m x 10 m x 3 m scan mesh, of "

@@ -256,9 +256,10 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
 
 # --------------------------------------------------------------------------- streaming
 def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,
-                    kinds: tuple[int, ...] | None = None):
+                    kinds: tuple[int, ...] | None = None, symmetric: bool = True):
     """Stream samples as dicts of float arrays: scan (64^3, metres), cad (32^3, voxel units),
-    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time and mixed."""
+    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time and mixed.
+    ``symmetric=False`` leaves the symmetric copies out of the heatmap targets (an ablation)."""
     folder = Path(folder)
     with np.load(folder / "cads.npz") as c:
         keys = list(c["keys"])
@@ -282,7 +283,8 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
                 continue
             c = index[str(d["cad_key"][i])]
             label = int(d["label"][i])
-            heat = (heatmap_target(d["kp_cad"][i].astype(np.float64), syms[c], centres[c]) if label
+            sym = syms[c] if symmetric else "__SYM_NONE"
+            heat = (heatmap_target(d["kp_cad"][i].astype(np.float64), sym, centres[c]) if label
                     else np.zeros((DF_DIM,) * 3, dtype=np.float32))
             yield {"scan": dequantise(d["crops"][i], float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
                    "scale": np.nan_to_num(d["scale"][i]), "label": label, "kind": int(d["kind"][i]),

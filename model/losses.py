@@ -1,0 +1,47 @@
+"""The paper's losses: heatmap (weighted BCE on sigmoid(S) + NLL of softmax(S)), compatibility
+BCE, scale MSE, weighted 1.0 / 0.1 / 0.2, heatmap and scale masked to positive samples.
+
+The paper sums the heatmap terms over the 32^3 voxels; here both are averaged over the
+voxels instead (the same ratio between them, a constant factor on the total) so the
+heatmap term does not drown the compatibility and scale terms at their 0.1 and 0.2 weights.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch.nn import functional as F
+
+POSITIVE_WEIGHT = 64.0   # w(x) on target voxels above POSITIVE_LEVEL
+NLL_WEIGHT = 64.0        # v
+POSITIVE_LEVEL = 0.05    # target voxels counted as positive (within about 5 voxels of a keypoint)
+WEIGHTS = {"heatmap": 1.0, "compat": 0.1, "scale": 0.2}
+
+
+@dataclass
+class LossSwitches:
+    """Ablations: train without a term (the paper's Table 1 variants)."""
+
+    compat: bool = True
+    scale: bool = True
+
+
+def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor,
+                        switches: LossSwitches = LossSwitches()) -> dict[str, torch.Tensor]:
+    positive = label > 0.5
+    zero = out["compat_logit"].sum() * 0.0
+    losses = {"heatmap": zero, "compat": zero, "scale": zero}
+    if positive.any():
+        logits = out["heatmap_logits"][positive].flatten(1)
+        target = heatmap[positive].flatten(1)
+        weight = torch.where(target > POSITIVE_LEVEL, POSITIVE_WEIGHT, 1.0)
+        bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="none").mean(1)
+        dist = target / target.sum(1, keepdim=True).clamp_min(1e-6)
+        nll = -(dist * F.log_softmax(logits, dim=1)).sum(1) / logits.shape[1]
+        losses["heatmap"] = (bce + NLL_WEIGHT * nll).mean()
+        if switches.scale:
+            losses["scale"] = F.mse_loss(out["scale"][positive], scale[positive])
+    if switches.compat:
+        losses["compat"] = F.binary_cross_entropy_with_logits(out["compat_logit"], label.float())
+    losses["total"] = sum(WEIGHTS[k] * losses[k] for k in WEIGHTS)
+    return losses

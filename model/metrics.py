@@ -1,0 +1,58 @@
+"""The figures of the paper's Table 1, accumulated over batches of predictions.
+
+- Heatmap F1: voxel-wise, against the blurred target, both thresholded at 0.5 (the
+  prediction is sigmoid(S)); a pair the compatibility head rejects (p < 0.5) predicts an
+  empty heatmap, as the pipeline never decodes it. Counts are summed over all samples, so
+  negatives (two thirds of them) can only add false positives.
+- Compatibility: precision-recall over the scores and average precision (the area under
+  the stepwise PR curve).
+- Scale: the mean of |s / s_gt - 1| over positives (percent).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class CorrespondenceMetrics:
+    def __init__(self):
+        self.tp = self.fp = self.fn = 0
+        self.scores: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        self.scale_errors: list[np.ndarray] = []
+
+    @torch.no_grad()
+    def add(self, out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor) -> None:
+        prob = torch.sigmoid(out["compat_logit"])
+        pred = (torch.sigmoid(out["heatmap_logits"]) >= 0.5) & (prob >= 0.5)[:, None, None, None]
+        target = (heatmap >= 0.5) & (label > 0.5)[:, None, None, None]
+        self.tp += int((pred & target).sum())
+        self.fp += int((pred & ~target).sum())
+        self.fn += int((~pred & target).sum())
+        self.scores.append(prob.cpu().numpy())
+        self.labels.append(label.cpu().numpy())
+        positive = label > 0.5
+        if positive.any():
+            err = (out["scale"][positive] / scale[positive] - 1).abs().mean(1)
+            self.scale_errors.append(100 * err.cpu().numpy())
+
+    def precision_recall(self) -> tuple[np.ndarray, np.ndarray]:
+        scores, labels = np.concatenate(self.scores), np.concatenate(self.labels) > 0.5
+        order = np.argsort(-scores, kind="stable")
+        hits = labels[order]
+        tp = np.cumsum(hits)
+        precision = tp / np.arange(1, len(hits) + 1)
+        recall = tp / max(int(hits.sum()), 1)
+        return precision, recall
+
+    def summary(self) -> dict:
+        precision, recall = self.precision_recall()
+        ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision))
+        f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
+        labels = np.concatenate(self.labels) > 0.5
+        scores = np.concatenate(self.scores)
+        return {"heatmap_f1": f1, "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
+                "heatmap_recall": self.tp / max(self.tp + self.fn, 1), "compat_ap": ap,
+                "compat_accuracy": float(np.mean((scores >= 0.5) == labels)),
+                "scale_error_percent": float(np.mean(np.concatenate(self.scale_errors))) if self.scale_errors else None,
+                "n_samples": int(len(labels)), "n_positive": int(labels.sum())}

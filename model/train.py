@@ -1,0 +1,281 @@
+"""Training the correspondence network: ``scan2cad train --data SAMPLES --out RUN_DIR``.
+
+- Data: shards of ``scan2cad samples``, streamed and shuffled, with the scan crop turned by a
+  random multiple of 90 degrees about the vertical axis (an exact grid rotation; targets in
+  CAD space do not change).
+- Optimiser: AdamW, learning rate 1e-3 halved at 50 % and 75 % of the steps (a step schedule as
+  in the paper). The paper's SGD (momentum 0.9, lr 0.01) is ``--optimizer sgd``; in the few
+  thousand steps a CPU session affords, Adam reaches a far lower loss.
+- CAD encoder pre-training: an auto-encoder on the distance fields of the samples' CAD models
+  before the main training (``--pretrain-steps``), its first two blocks then frozen
+  (``--freeze-pretrained``), the paper's "PT" variants.
+- Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
+  the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` and
+  ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..core.progress import Progress
+from .losses import LossSwitches, correspondence_loss
+from .metrics import CorrespondenceMetrics
+from .network import CONFIGS, CadDecoder, CorrespondenceNet
+from .samples import iterate_samples
+from .weights import save_weights
+
+
+@dataclass
+class TrainSettings:
+    config: str = "small"
+    steps: int = 3000
+    batch: int = 16
+    lr: float = 1e-3
+    optimizer: str = "adamw"
+    seed: int = 0
+    pretrain_steps: int = 300
+    freeze_pretrained: bool = False
+    symmetry: bool = True         # ablation: False trains on targets without symmetric copies
+    compat: bool = True
+    scale: bool = True
+    checkpoint_every: int = 250
+    validate_every: int = 500
+    val_samples: int = 600
+    max_minutes: float | None = None
+
+
+def _batches(folder: Path, batch: int, seed: int, rotate: bool, symmetry: bool):
+    """Endless batches (epoch after epoch, each shuffled with its own seed) as torch tensors."""
+    epoch = 0
+    while True:
+        rng = np.random.default_rng([seed, epoch])
+        items = []
+        for s in iterate_samples(folder, shuffle=True, seed=seed * 1000 + epoch, symmetric=symmetry):
+            scan = s["scan"]
+            if rotate:
+                scan = np.rot90(scan, k=int(rng.integers(4)), axes=(0, 1))
+            items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
+            if len(items) == batch:
+                yield _stack(items)
+                items = []
+        epoch += 1
+
+
+def _stack(items):
+    scan, cad, heat, scale, label = zip(*items)
+    return (torch.from_numpy(np.stack(scan)), torch.from_numpy(np.stack(cad)), torch.from_numpy(np.stack(heat)),
+            torch.from_numpy(np.stack(scale).astype(np.float32)), torch.tensor(label, dtype=torch.float32))
+
+
+def _prefetch(generator, depth: int = 3):
+    """Prepare batches in a thread while the network computes (numpy releases the GIL)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+
+    def work():
+        for item in generator:
+            q.put(item)
+
+    threading.Thread(target=work, daemon=True).start()
+    while True:
+        yield q.get()
+
+
+def validation_batches(folder: Path, count: int, batch: int = 32):
+    items = []
+    for s in iterate_samples(folder, shuffle=True, seed=12345):
+        items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
+        if len(items) == count:
+            break
+    return [_stack(items[i:i + batch]) for i in range(0, len(items), batch)]
+
+
+@torch.no_grad()
+def evaluate_batches(net: CorrespondenceNet, batches) -> dict:
+    net.eval()
+    metrics = CorrespondenceMetrics()
+    for scan, cad, heat, scale, label in batches:
+        metrics.add(net(scan, cad), heat, scale, label)
+    return metrics.summary()
+
+
+def pretrain_cad_encoder(net: CorrespondenceNet, folder: Path, steps: int, seed: int, log=None) -> None:
+    """Auto-encode the samples' CAD distance fields (MSE), so the CAD encoder starts from shape features."""
+    with np.load(folder / "cads.npz") as c:
+        dfs = torch.from_numpy(c["dfs"].astype(np.float32))
+    decoder = CadDecoder(net.config.cad_channels[2])
+    params = list(net.cad_encoder.parameters()) + list(decoder.parameters())
+    opt = torch.optim.AdamW(params, lr=2e-3)
+    gen = torch.Generator().manual_seed(seed)
+    net.cad_encoder.train()
+    for step in range(steps):
+        idx = torch.randint(len(dfs), (min(32, len(dfs)),), generator=gen)
+        df = dfs[idx]
+        target = torch.clamp(df, 0, 4.0) / 4.0
+        loss = torch.nn.functional.mse_loss(decoder(net.encode_cad(df))[:, 0], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if log and (step + 1) % 100 == 0:
+            log(f"pretrain step {step + 1}/{steps}: reconstruction MSE {loss.item():.4f}")
+
+
+def _make_optimizer(net, settings: TrainSettings):
+    params = [p for p in net.parameters() if p.requires_grad]
+    if settings.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=settings.lr, momentum=0.9, weight_decay=1e-4)
+    if settings.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=settings.lr, weight_decay=1e-4)
+    raise ValueError(f"unknown optimizer {settings.optimizer!r} (adamw or sgd)")
+
+
+def _lr_at(step: int, settings: TrainSettings) -> float:
+    return settings.lr * (0.5 ** ((step >= settings.steps // 2) + (step >= 3 * settings.steps // 4)))
+
+
+def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainSettings(),
+          val_samples: str | Path | None = None, progress: bool = True) -> dict:
+    samples, out = Path(samples), Path(out)
+    if not (samples / "cads.npz").is_file():
+        raise FileNotFoundError(f"{samples}: not a samples folder (no cads.npz); make one with 'scan2cad samples'")
+    if settings.config not in CONFIGS:
+        raise ValueError(f"unknown network configuration {settings.config!r}; choose from {', '.join(CONFIGS)}")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(settings.seed)
+    np.random.seed(settings.seed)
+    net = CorrespondenceNet(CONFIGS[settings.config])
+    checkpoint = out / "checkpoint.pt"
+    log_path = out / "train_log.csv"
+    step = 0
+    elapsed_before = 0.0
+
+    def log(msg):
+        with open(out / "train.log", "a") as f:
+            f.write(msg + "\n")
+
+    if checkpoint.is_file():
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        if state["settings"] != json.loads(json.dumps(asdict(settings))):
+            raise ValueError(f"{checkpoint} was made with other settings; use another --out or the same settings")
+        net.load_state_dict(state["model"])
+        step, elapsed_before = int(state["step"]), float(state["elapsed"])
+        log(f"resumed at step {step}")
+    else:
+        (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
+        if settings.pretrain_steps:
+            pretrain_cad_encoder(net, samples, settings.pretrain_steps, settings.seed, log)
+    if settings.freeze_pretrained:
+        for p in net.cad_encoder.layers[:2].parameters():
+            p.requires_grad_(False)
+    opt = _make_optimizer(net, settings)
+    if checkpoint.is_file():
+        opt.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["optimizer"])
+    switches = LossSwitches(compat=settings.compat, scale=settings.scale)
+    val_folder = Path(val_samples) if val_samples else None
+    val = validation_batches(val_folder, settings.val_samples) if val_folder else None
+
+    stream = _prefetch(_batches(samples, settings.batch, settings.seed, True, settings.symmetry))
+    for _ in range(step):  # the same batches as an uninterrupted run would see next
+        next(stream)
+    bar = Progress(settings.steps - step, "train") if progress else None
+    started = time.perf_counter()
+    new_log = not log_path.is_file()
+    with open(log_path, "a", newline="") as f:
+        writer = csv.writer(f)
+        if new_log:
+            writer.writerow(["step", "lr", "loss", "heatmap", "compat", "scale", "seconds"])
+        while step < settings.steps:
+            net.train()
+            for group in opt.param_groups:
+                group["lr"] = _lr_at(step, settings)
+            scan, cad, heat, scale, label = next(stream)
+            losses = correspondence_loss(net(scan, cad), heat, scale, label, switches)
+            opt.zero_grad()
+            losses["total"].backward()
+            opt.step()
+            step += 1
+            elapsed = elapsed_before + time.perf_counter() - started
+            writer.writerow([step, _lr_at(step - 1, settings), *(f"{losses[k].item():.5f}" for k in
+                                                                   ("total", "heatmap", "compat", "scale")), f"{elapsed:.1f}"])
+            if bar and (step % 10 == 0 or step == settings.steps):
+                bar.update(10 if step % 10 == 0 else step % 10, note=f"loss {losses['total'].item():.3f}")
+            out_of_time = settings.max_minutes is not None and elapsed > 60 * settings.max_minutes
+            if val and (step % settings.validate_every == 0 or step == settings.steps or out_of_time):
+                figures = evaluate_batches(net, val)
+                _append_val(out / "val_log.csv", step, figures)
+                log(f"step {step}: {json.dumps(figures)}")
+            if step % settings.checkpoint_every == 0 or step == settings.steps or out_of_time:
+                f.flush()
+                _save_checkpoint(checkpoint, net, opt, step, elapsed, settings)
+            if out_of_time:
+                log(f"stopped at step {step}: the {settings.max_minutes} minute budget is spent")
+                break
+    info = {"steps": step, "train_seconds": elapsed_before + time.perf_counter() - started,
+            "settings": asdict(settings), "samples": str(samples)}
+    save_weights(out / "weights.pt", net, info)
+    plot_curves(out)
+    return info
+
+
+def _append_val(path: Path, step: int, figures: dict) -> None:
+    new = not path.is_file()
+    with open(path, "a", newline="") as f:
+        writer = csv.writer(f)
+        keys = ["heatmap_f1", "compat_ap", "compat_accuracy", "scale_error_percent"]
+        if new:
+            writer.writerow(["step", *keys])
+        writer.writerow([step, *(figures[k] for k in keys)])
+
+
+def _save_checkpoint(path: Path, net, opt, step: int, elapsed: float, settings: TrainSettings) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "step": step, "elapsed": elapsed,
+                "settings": json.loads(json.dumps(asdict(settings)))}, tmp)
+    tmp.replace(path)
+
+
+def plot_curves(run: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = run / "train_log.csv"
+    if not log.is_file():
+        return None
+    rows = list(csv.DictReader(open(log)))
+    if not rows:
+        return None
+    steps = np.array([int(r["step"]) for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+    window = max(1, len(rows) // 50)
+    for key in ("loss", "heatmap", "compat", "scale"):
+        values = np.array([float(r[key]) for r in rows])
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+        axes[0].plot(steps[window - 1:], smooth, label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training losses (moving average)")
+    axes[0].legend()
+    val = run / "val_log.csv"
+    if val.is_file():
+        vrows = list(csv.DictReader(open(val)))
+        vs = [int(r["step"]) for r in vrows]
+        axes[1].plot(vs, [float(r["heatmap_f1"]) for r in vrows], "o-", label="heatmap F1")
+        axes[1].plot(vs, [float(r["compat_ap"]) for r in vrows], "o-", label="compatibility AP")
+        axes[1].set_ylim(0, 1)
+        axes[1].legend()
+    axes[1].set_xlabel("step")
+    axes[1].set_title("validation (unseen CAD models)")
+    path = run / "curves.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,186 @@
+"""The correspondence network: shapes, losses, metrics, training and resuming, weights, inference."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from scan2cad.model import weights as weights_io
+from scan2cad.model.inference import Predictor, otsu_threshold
+from scan2cad.model.losses import correspondence_loss
+from scan2cad.model.metrics import CorrespondenceMetrics
+from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, multiply_adds
+from scan2cad.model.train import TrainSettings, train
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_network_shapes_and_published_feature_sizes(name):
+    net = CorrespondenceNet(CONFIGS[name]).eval()
+    scan, cad = torch.zeros(2, 64, 64, 64), torch.zeros(2, 32, 32, 32)
+    assert net.encode_scan(scan).shape == (2, 64, 4, 4, 4)
+    assert net.encode_cad(cad).shape == (2, 8, 4, 4, 4)
+    out = net(scan, cad)
+    assert out["heatmap_logits"].shape == (2, 32, 32, 32) and out["compat_logit"].shape == (2,)
+    assert out["scale"].shape == (2, 3)
+    heat = heatmap_from_logits(out["heatmap_logits"])
+    assert torch.all(heat >= 0) and torch.all(heat.flatten(1).sum(1) <= 1.0 + 1e-5)
+
+
+def test_small_is_cheaper_than_paper():
+    small, paper = multiply_adds(CONFIGS["small"]), multiply_adds(CONFIGS["paper"])
+    assert sum(small.values()) * 4 < sum(paper.values())
+
+
+def _batch(n=4, positives=2):
+    torch.manual_seed(0)
+    heat = torch.zeros(n, 32, 32, 32)
+    heat[:positives, 10, 12, 14] = 1.0
+    label = torch.tensor([1.0] * positives + [0.0] * (n - positives))
+    return torch.randn(n, 64, 64, 64) * 0.05, torch.rand(n, 32, 32, 32) * 4, heat, torch.ones(n, 3) * 1.2, label
+
+
+def test_heatmap_and_scale_losses_are_masked_to_positives():
+    net = CorrespondenceNet(CONFIGS["small"])
+    scan, cad, heat, scale, label = _batch()
+    out = net(scan, cad)
+    full = correspondence_loss(out, heat, scale, label)
+    out2 = {k: v.clone() for k, v in out.items()}
+    out2["heatmap_logits"][2:] += 100.0  # negatives' heatmaps and scales do not count
+    out2["scale"][2:] += 100.0
+    masked = correspondence_loss(out2, heat, scale, label)
+    assert torch.isclose(full["heatmap"], masked["heatmap"]) and torch.isclose(full["scale"], masked["scale"])
+    assert full["total"].item() == pytest.approx(
+        full["heatmap"].item() + 0.1 * full["compat"].item() + 0.2 * full["scale"].item(), rel=1e-5)
+    none = correspondence_loss(out, heat, scale, torch.zeros(4))
+    assert none["heatmap"].item() == 0 and none["scale"].item() == 0 and none["compat"].item() > 0
+
+
+def test_metrics_on_hand_made_predictions():
+    m = CorrespondenceMetrics()
+    logits = torch.full((3, 32, 32, 32), -10.0)
+    logits[0, 5:7, 5, 5] = 10.0          # positive: one voxel right, one wrong
+    logits[2, 0, 0, 0] = 10.0            # negative, rejected by compatibility: ignored
+    heat = torch.zeros(3, 32, 32, 32)
+    heat[0, 5, 5, 5] = heat[0, 9, 9, 9] = 1.0
+    out = {"heatmap_logits": logits, "compat_logit": torch.tensor([5.0, 2.0, -5.0]), "scale": torch.ones(3, 3)}
+    m.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
+    s = m.summary()
+    assert (m.tp, m.fp, m.fn) == (1, 1, 1) and s["heatmap_f1"] == pytest.approx(0.5)
+    assert s["compat_ap"] == pytest.approx(1.0) and s["scale_error_percent"] == pytest.approx(50.0)
+    m2 = CorrespondenceMetrics()
+    out["compat_logit"] = torch.tensor([-1.0, 2.0, -5.0])  # the positive ranked second of three
+    m2.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
+    assert m2.summary()["compat_ap"] == pytest.approx(0.5)
+
+
+def test_otsu_splits_two_groups():
+    values = np.concatenate([np.random.default_rng(0).normal(0.1, 0.03, 500), np.random.default_rng(1).normal(0.8, 0.05, 100)])
+    t = otsu_threshold(values)
+    assert 0.25 < t < 0.65
+
+
+@pytest.fixture(scope="module")
+def tiny_samples(tmp_path_factory):
+    from scan2cad.model.samples import make_samples
+    from scan2cad.synth.dataset import SynthSettings, make_dataset
+
+    root = tmp_path_factory.mktemp("model")
+    make_dataset(root / "data", SynthSettings(scenes=2, seed=6, models_per_family=3, frames=30, image_width=96,
+                                              write_vox=False), workers=1, progress=False)
+    ids = (root / "data" / "splits" / "train.txt").read_text().split() + \
+        (root / "data" / "splits" / "test.txt").read_text().split()
+    make_samples(root / "data", root / "samples", ids[:1], workers=1, progress=False, cache_dir=root / "cache")
+    return root
+
+
+def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
+    settings = TrainSettings(steps=6, batch=4, pretrain_steps=5, checkpoint_every=3, validate_every=3, val_samples=16)
+    run = tiny_samples / "run"
+    info = train(tiny_samples / "samples", run, settings, val_samples=tiny_samples / "samples", progress=False)
+    assert info["steps"] == 6 and (run / "weights.pt").is_file() and (run / "curves.png").stat().st_size > 5000
+    rows = (run / "train_log.csv").read_text().splitlines()
+    assert rows[0].startswith("step,lr,loss") and len(rows) == 7
+    assert len((run / "val_log.csv").read_text().splitlines()) == 3
+    # An interrupted run resumes from its checkpoint and ends where an uninterrupted one does.
+    straight = tiny_samples / "straight"
+    train(tiny_samples / "samples", straight, settings, progress=False)
+    cut = tiny_samples / "cut"
+    train(tiny_samples / "samples", cut, TrainSettings(**{**settings.__dict__, "steps": 6, "max_minutes": 0.0}), progress=False)
+    assert len((cut / "train_log.csv").read_text().splitlines()) == 2  # stopped after one step
+    with pytest.raises(ValueError, match="other settings"):
+        train(tiny_samples / "samples", cut, settings, progress=False)
+    a, _ = weights_io.load_weights(straight / "weights.pt")
+    b, _ = weights_io.load_weights(run / "weights.pt")
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), k  # the same seed, the same run
+
+
+def test_weights_load_without_pickle_and_are_checked(tmp_path):
+    net = CorrespondenceNet(CONFIGS["small"])
+    path = weights_io.save_weights(tmp_path / "w.pt", net, {"note": "test"})
+    back, info = weights_io.load_weights(path)
+    assert info == {"note": "test"} and not back.training
+    data = torch.load(path, weights_only=True)
+    data["state_dict"].pop(next(iter(data["state_dict"])))
+    torch.save(data, tmp_path / "broken.pt")
+    with pytest.raises(weights_io.WeightsError, match="1 missing"):
+        weights_io.load_weights(tmp_path / "broken.pt")
+    data["config"]["bottleneck"] = "many"
+    torch.save({**data, "format": "other"}, tmp_path / "other.pt")
+    with pytest.raises(weights_io.WeightsError, match="not a scan2cad weights file"):
+        weights_io.load_weights(tmp_path / "other.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(weights_io.WeightsError, match="not a readable weights file"):
+        weights_io.load_weights(tmp_path / "junk.pt")
+
+
+def test_predictor_encodes_once_and_decodes_only_kept_pairs():
+    from scan2cad.core.scan_sdf import ScanSDF
+
+    net = CorrespondenceNet(CONFIGS["small"]).eval()
+    calls = {"decoder": 0}
+    original = net.decoder.forward
+
+    def counting(z):
+        calls["decoder"] += len(z)
+        return original(z)
+
+    net.decoder.forward = counting
+    grid = np.indices((40, 40, 40)).reshape(3, -1).T * 0.03
+    sdf = np.clip(np.linalg.norm(grid - 0.6, axis=1) - 0.3, -0.15, 0.15).reshape(40, 40, 40).astype(np.float32)
+    scan = ScanSDF(sdf, np.ones_like(sdf, bool), np.diag([0.03, 0.03, 0.03, 1.0]))
+    keypoints = np.array([[0.6, 0.6, 0.9], [0.9, 0.6, 0.6], [0.6, 0.3, 0.6]])
+    dfs = np.random.default_rng(0).uniform(0, 5, (4, 32, 32, 32)).astype(np.float32)
+    pred = Predictor(net).predict(scan, keypoints, dfs, min_compatibility=0.0)
+    assert pred.compatibility.shape == (3, 4)
+    assert calls["decoder"] == len(pred.pairs) == np.sum(pred.compatibility >= pred.threshold)
+    assert pred.heatmaps.shape == (len(pred.pairs), 32, 32, 32) and pred.scales.shape == (len(pred.pairs), 3)
+    # Compatibilities from the split path equal the full network's.
+    from scan2cad.model.samples import scan_crop
+
+    crops = torch.from_numpy(np.stack([scan_crop(scan, p) for p in keypoints]))
+    with torch.no_grad():
+        full = torch.sigmoid(net(crops, torch.from_numpy(dfs[[1, 1, 1]]))["compat_logit"]).numpy()
+    assert np.allclose(full, pred.compatibility[:, 1], atol=1e-5)
+
+
+def test_shipped_weights_load_and_say_how_they_were_made():
+    if not weights_io.SHIPPED.is_file():
+        pytest.skip("no shipped weights in this checkout")
+    net, info = weights_io.load_weights()
+    assert info["steps"] > 0 and info["settings"]["config"] == net.config.name
+    assert weights_io.SHIPPED.stat().st_size < 30 * 2 ** 20
+
+
+def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
+    net = CorrespondenceNet(CONFIGS["small"])
+    weights_io.save_weights(tmp_path / "w.pt", net)
+    out = tmp_path / "eval.json"
+    proc = subprocess.run([sys.executable, "-m", "scan2cad", "eval-correspondences", "--samples",
+                           str(tiny_samples / "samples"), "--weights", str(tmp_path / "w.pt"), "--json", str(out),
+                           "--limit", "40"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert 0 <= data["heatmap_f1"] <= 1 and 0 <= data["compat_ap"] <= 1 and data["n_samples"] == 40
