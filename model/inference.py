@@ -61,9 +61,11 @@ class Predictor:
         return torch.cat(feats) if feats else torch.zeros(0)
 
     @torch.no_grad()
-    def encode_cads(self, dfs: np.ndarray) -> torch.Tensor:
-        return torch.cat([self.net.encode_cad(torch.from_numpy(np.asarray(dfs[i:i + self.batch], dtype=np.float32))
-                                              .to(self.device)) for i in range(0, len(dfs), self.batch)])
+    def encode_cads(self, dfs: np.ndarray) -> list[torch.Tensor]:
+        """Each CAD's encoder levels (32^3 field, 16^3, 8^3, 4^3), batched over the models."""
+        chunks = [self.net.encode_cad_levels(torch.from_numpy(np.asarray(dfs[i:i + self.batch], dtype=np.float32))
+                                             .to(self.device)) for i in range(0, len(dfs), self.batch)]
+        return [torch.cat(level) for level in zip(*chunks)]
 
     @torch.no_grad()
     def predict(self, scan: ScanSDF, keypoints: np.ndarray, cad_dfs: np.ndarray, min_compatibility: float = 0.5,
@@ -77,7 +79,8 @@ class Predictor:
         if k == 0 or m == 0:
             return PairPredictions(np.zeros((k, m)), 0.5, np.zeros((0, 2), int), np.zeros((0, 32, 32, 32), np.float32),
                                    np.zeros((0, 3), np.float32))
-        scan_feat, cad_feat = self.encode_scan(scan, keypoints), self.encode_cads(cad_dfs)
+        scan_feat, cad_levels = self.encode_scan(scan, keypoints), self.encode_cads(cad_dfs)
+        cad_feat = cad_levels[-1]
         compat = np.zeros((k, m), dtype=np.float32)
         for i in range(0, k, self.batch):
             s = scan_feat[i:i + self.batch]
@@ -95,7 +98,8 @@ class Predictor:
             chunk = kept[i:i + self.batch]
             z = self.net.join(scan_feat[chunk[:, 0]], cad_feat[chunk[:, 1]])
             _, scale = self.net.heads(z)
-            heatmaps.append(heatmap_from_logits(self.net.decoder(z)).cpu().numpy())
+            levels = [level[chunk[:, 1]] for level in cad_levels]
+            heatmaps.append(heatmap_from_logits(self.net.decode(z, levels)).cpu().numpy())
             scales.append(scale.cpu().numpy())
         return PairPredictions(compat, threshold, kept,
                                np.concatenate(heatmaps) if heatmaps else np.zeros((0, 32, 32, 32), np.float32),

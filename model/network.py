@@ -30,6 +30,9 @@ class NetworkConfig:
     decoder_channels: tuple[int, int, int]     # at 8^3, 16^3, 32^3
     scan_res_blocks: tuple[int, int, int, int] = (2, 2, 1, 1)  # residual blocks at each scan level
     decoder_res_blocks: tuple[int, int, int] = (1, 1, 1)
+    # Feed the CAD encoder's 8^3 and 16^3 features and the CAD field itself into the decoder at
+    # the same resolutions, so the heatmap need not rebuild the CAD surface from a 4^3 code.
+    cad_skips: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -40,7 +43,7 @@ CONFIGS = {
     "paper": NetworkConfig("paper", (32, 64, 64, 64), (16, 32, 8), 40, (64, 32, 16), (2, 2, 1, 1), (1, 1, 1)),
     # A quarter of the multiply-adds, for training on a 2-core CPU in a session.
     # (No residual blocks at full resolution, where most of the paper network's cost is.)
-    "small": NetworkConfig("small", (8, 16, 32, 64), (8, 16, 8), 40, (32, 16, 8), (0, 2, 1, 1), (1, 1, 0)),
+    "small": NetworkConfig("small", (8, 16, 32, 64), (8, 16, 8), 40, (32, 16, 8), (0, 2, 1, 1), (1, 1, 0), True),
 }
 
 
@@ -88,7 +91,16 @@ class CadEncoder(nn.Module):
             conv_block(c[1], c[2], 2))                               # 4^3
 
     def forward(self, df):
-        return self.layers(torch.clamp(df, 0, CAD_DF_CLIP) / CAD_DF_CLIP)
+        return self.levels(df)[-1]
+
+    def levels(self, df) -> list[torch.Tensor]:
+        """[normalised field 32^3, features 16^3, 8^3, 4^3]."""
+        x = torch.clamp(df, 0, CAD_DF_CLIP) / CAD_DF_CLIP
+        out = [x]
+        for layer in self.layers:
+            x = layer(x)
+            out.append(x)
+        return out
 
 
 class CadDecoder(nn.Module):
@@ -108,19 +120,27 @@ class CadDecoder(nn.Module):
 class HeatmapDecoder(nn.Module):
     """Bottleneck B x 4^3 -> heatmap logits 32^3."""
 
-    def __init__(self, cin: int, c: tuple[int, int, int], blocks: tuple[int, int, int]):
+    def __init__(self, cin: int, c: tuple[int, int, int], blocks: tuple[int, int, int],
+                 skip_channels: tuple[int, int, int] = (0, 0, 0)):
         super().__init__()
         self.up = nn.ModuleList()
+        self.merge = nn.ModuleList()
         prev = cin
-        for ch, n in zip(c, blocks):
+        for ch, n, skip in zip(c, blocks, skip_channels):
             self.up.append(nn.Sequential(nn.ConvTranspose3d(prev, ch, 4, 2, 1, bias=False), nn.BatchNorm3d(ch),
-                                         nn.ReLU(inplace=True), *[ResBlock(ch) for _ in range(n)]))
+                                         nn.ReLU(inplace=True)))
+            merge = [conv_block(ch + skip, ch, 1, 1)] if skip else []
+            self.merge.append(nn.Sequential(*merge, *[ResBlock(ch) for _ in range(n)]))
             prev = ch
         self.out = nn.Conv3d(prev, 1, 3, 1, 1)
 
-    def forward(self, z):
-        for layer in self.up:
-            z = layer(z)
+    def forward(self, z, skips: list[torch.Tensor] | None = None):
+        """``skips``: the CAD features at 8^3, 16^3 and 32^3 (when the network was built with them)."""
+        for i, (up, merge) in enumerate(zip(self.up, self.merge)):
+            z = up(z)
+            if skips is not None:
+                z = torch.cat([z, skips[i]], dim=1)
+            z = merge(z)
         return self.out(z)[:, 0]
 
 
@@ -135,7 +155,8 @@ class CorrespondenceNet(nn.Module):
         flat = config.bottleneck * 4 ** 3
         self.compatibility = nn.Sequential(nn.Flatten(), nn.Linear(flat, 128), nn.ReLU(inplace=True), nn.Linear(128, 1))
         self.scale = nn.Sequential(nn.Flatten(), nn.Linear(flat, 128), nn.ReLU(inplace=True), nn.Linear(128, 3))
-        self.decoder = HeatmapDecoder(config.bottleneck, config.decoder_channels, config.decoder_res_blocks)
+        skips = (config.cad_channels[1], config.cad_channels[0], 1) if config.cad_skips else (0, 0, 0)
+        self.decoder = HeatmapDecoder(config.bottleneck, config.decoder_channels, config.decoder_res_blocks, skips)
 
     # The stages apart, so inference can encode each crop and each CAD once and decode only kept pairs.
     def encode_scan(self, sdf):
@@ -143,6 +164,16 @@ class CorrespondenceNet(nn.Module):
 
     def encode_cad(self, df):
         return self.cad_encoder(df[:, None] if df.dim() == 4 else df)
+
+    def encode_cad_levels(self, df) -> list[torch.Tensor]:
+        """The CAD encoder's outputs at 32^3 (the field), 16^3, 8^3 and 4^3."""
+        return self.cad_encoder.levels(df[:, None] if df.dim() == 4 else df)
+
+    def decode(self, z, cad_levels: list[torch.Tensor] | None = None):
+        """Heatmap logits from the bottleneck (and the CAD levels, for a network with skips)."""
+        if not self.config.cad_skips:
+            return self.decoder(z)
+        return self.decoder(z, [cad_levels[2], cad_levels[1], cad_levels[0]])
 
     def join(self, scan_feat, cad_feat):
         return self.bottleneck(torch.cat([scan_feat, cad_feat], dim=1))
@@ -152,9 +183,10 @@ class CorrespondenceNet(nn.Module):
         return self.compatibility(z)[:, 0], 1.0 + self.scale(z)
 
     def forward(self, scan_sdf, cad_df):
-        z = self.join(self.encode_scan(scan_sdf), self.encode_cad(cad_df))
+        levels = self.encode_cad_levels(cad_df)
+        z = self.join(self.encode_scan(scan_sdf), levels[-1])
         compat, scale = self.heads(z)
-        return {"heatmap_logits": self.decoder(z), "compat_logit": compat, "scale": scale}
+        return {"heatmap_logits": self.decode(z, levels), "compat_logit": compat, "scale": scale}
 
 
 def heatmap_from_logits(logits: torch.Tensor) -> torch.Tensor:
@@ -168,9 +200,10 @@ def multiply_adds(config: NetworkConfig) -> dict[str, float]:
     net = CorrespondenceNet(config)
     counts = {}
 
-    def count(module, shape):
+    def count(module, shape, hooked=None):
         total = 0
         hooks = []
+        hooked = hooked or module
 
         def hook(m, inp, out):
             nonlocal total
@@ -178,7 +211,7 @@ def multiply_adds(config: NetworkConfig) -> dict[str, float]:
                 k = m.kernel_size[0] * m.kernel_size[1] * m.kernel_size[2]
                 vox = out.shape[2] * out.shape[3] * out.shape[4] if isinstance(m, nn.Conv3d) else inp[0].shape[2] * inp[0].shape[3] * inp[0].shape[4]
                 total += k * m.in_channels * m.out_channels * vox
-        for m in module.modules():
+        for m in hooked.modules():
             hooks.append(m.register_forward_hook(hook))
         with torch.no_grad():
             module(torch.zeros(shape))
@@ -189,5 +222,10 @@ def multiply_adds(config: NetworkConfig) -> dict[str, float]:
     net.eval()
     counts["scan_encoder"] = count(net.scan_encoder, (1, 1, 64, 64, 64))
     counts["cad_encoder"] = count(net.cad_encoder, (1, 1, 32, 32, 32))
-    counts["decoder"] = count(net.decoder, (1, config.bottleneck, 4, 4, 4))
+    if config.cad_skips:
+        with torch.no_grad():
+            levels = net.encode_cad_levels(torch.zeros(1, 32, 32, 32))
+        counts["decoder"] = count(lambda z: net.decode(z, levels), (1, config.bottleneck, 4, 4, 4), net.decoder)
+    else:
+        counts["decoder"] = count(net.decoder, (1, config.bottleneck, 4, 4, 4))
     return counts

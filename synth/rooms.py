@@ -213,7 +213,7 @@ class Layout:
             yaw = (np.arctan2(ey[1], ey[0]) - np.pi / 2 if facing is None else facing) + self.rng.normal(0, 0.15)
             xy = centre + ex * self.rng.uniform(-0.6, 0.6) + ey * self.rng.uniform(-0.5, 0.5)
             own = footprint(model, s, yaw, xy)
-            if not all(_inside_quad(p, fp, 0.02) for p in own):
+            if not all(in_quad(p, fp, 0.02) for p in own):
                 continue
             if any(overlaps(own, other, 0.02) for other in standing):
                 continue
@@ -271,7 +271,9 @@ class Layout:
         return None
 
 
-def _inside_quad(p, quad, margin) -> bool:
+def in_quad(p, quad, margin: float = 0.0) -> bool:
+    """Whether floor point p lies in a footprint quad at least ``margin`` inside its edges
+    (a negative margin lets it lie that far outside)."""
     o, ex, ey = quad[0], quad[1] - quad[0], quad[3] - quad[0]
     u = np.dot(p - o, ex) / np.dot(ex, ex)
     v = np.dot(p - o, ey) / np.dot(ey, ey)

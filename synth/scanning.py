@@ -21,6 +21,7 @@ import trimesh
 
 from ..core.fusion import Camera, DepthRenderer, FusedVolume, crop_to_observed, extract_mesh, fuse, look_at
 from ..core.geometry import so3_exp
+from .rooms import in_quad
 
 
 @dataclass
@@ -37,7 +38,7 @@ def trajectory(room, rng, n_frames: int, targets: np.ndarray) -> list[tuple[np.n
     free = []
     for _ in range(400):
         p = rng.uniform([x0 + 0.5, y0 + 0.5], [x1 - 0.5, y1 - 0.5])
-        if room.contains(p[None], 0.5)[0] and not any(_in_quad(p, pl.footprint, 0.3) for pl in room.placements):
+        if room.contains(p[None], 0.5)[0] and not any(in_quad(p, pl.footprint, -0.3) for pl in room.placements):
             free.append(p)
         if len(free) >= 7:
             break
@@ -77,14 +78,6 @@ def trajectory(room, rng, n_frames: int, targets: np.ndarray) -> list[tuple[np.n
             target = eye + np.array([*(ahead / (np.linalg.norm(ahead) + 1e-9)), -0.4])
         poses.append((look_at(eye, target), eye))
     return poses
-
-
-def _in_quad(p, quad, margin) -> bool:
-    o, ex, ey = quad[0], quad[1] - quad[0], quad[3] - quad[0]
-    u = np.dot(p - o, ex) / np.dot(ex, ex)
-    v = np.dot(p - o, ey) / np.dot(ey, ey)
-    mu, mv = margin / np.linalg.norm(ex), margin / np.linalg.norm(ey)
-    return -mu <= u <= 1 + mu and -mv <= v <= 1 + mv
 
 
 class DepthSensor:

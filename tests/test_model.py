@@ -143,9 +143,9 @@ def test_predictor_encodes_once_and_decodes_only_kept_pairs():
     calls = {"decoder": 0}
     original = net.decoder.forward
 
-    def counting(z):
+    def counting(z, *skips):
         calls["decoder"] += len(z)
-        return original(z)
+        return original(z, *skips)
 
     net.decoder.forward = counting
     grid = np.indices((40, 40, 40)).reshape(3, -1).T * 0.03
