@@ -179,9 +179,10 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
     coarse_ijk = np.indices(coarse_shape).reshape(3, -1).T
     centres = (coarse_ijk * coarse_factor + (coarse_factor - 1) / 2) * voxel + grid2world[:3, 3]
     coarse_known, coarse_free = _observe(centres, views, cube_maps, camera, truncation)
-    up = tuple(slice(0, n) for n in shape)
-    expand = lambda a: a.reshape(coarse_shape).repeat(coarse_factor, 0).repeat(coarse_factor, 1).repeat(coarse_factor, 2)[up]
-    known = expand(coarse_known & coarse_free)
+    fine = (coarse_known & coarse_free).reshape(coarse_shape)
+    for axis in range(3):
+        fine = fine.repeat(coarse_factor, axis)
+    known = fine[tuple(slice(0, n) for n in shape)]
     sdf = np.where(known, truncation, -truncation).astype(np.float32)
     known[band] = band_known
     # The sign: a voxel some view saw in front of a surface is free space (a ray went through
