@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -50,7 +49,8 @@ def _cmd_keypoints(args) -> int:
     from .core.keypoints import HarrisSettings
 
     data = Dataset(args.data)
-    ids = _split_ids(data, args.split)[: args.scenes] if args.scenes else _split_ids(data, args.split)
+    ids = _split_ids(data, args.split)
+    ids = ids[: args.scenes] if args.scenes else ids
     rows = keypoint_report(data, ids, tuning_grid() if args.tune else [HarrisSettings()])
     rows.sort(key=lambda r: -r["objects_with_4_or_more"])
     for r in rows:

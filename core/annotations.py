@@ -83,10 +83,6 @@ def parse_trs(value, path, field_name: str) -> Pose:
     return Pose(t, q, s)
 
 
-def trs_dict(pose: Pose) -> dict:
-    return pose.as_dict()
-
-
 def _keypoints(value, path, field_name: str) -> np.ndarray:
     n = require(value, "n_keypoints", path, field_name)
     if isinstance(n, bool) or not isinstance(n, int) or n < 0:
@@ -164,13 +160,13 @@ def annotations_to_json(scans: list[ScanAnnotation]) -> list[dict]:
         for m in scan.models:
             models.append({
                 "catid_cad": m.catid, "id_cad": m.id_cad, "sym": m.sym,
-                "trs": trs_dict(m.pose_world),
+                "trs": m.pose_world.as_dict(),
                 "center": np.asarray(m.center).tolist(), "bbox": np.asarray(m.bbox).tolist(),
                 "keypoints_scan": {"n_keypoints": len(m.keypoints_scan), "position": m.keypoints_scan.reshape(-1).tolist()},
                 "keypoints_cad": {"n_keypoints": len(m.keypoints_cad), "position": m.keypoints_cad.reshape(-1).tolist()},
             })
         out.append({"id_scan": scan.id_scan, "id_alignment": scan.id_alignment,
-                    "n_aligned_models": len(models), "trs": trs_dict(scan.pose_world), "aligned_models": models})
+                    "n_aligned_models": len(models), "trs": scan.pose_world.as_dict(), "aligned_models": models})
     return out
 
 

@@ -14,8 +14,13 @@ import torch
 from ..core.datasets import Dataset
 from .metrics import CorrespondenceMetrics
 from .samples import SampleSettings, iterate_samples, make_samples
-from .train import _stack
+from .train import stack_samples
 from .weights import load_weights
+
+
+def _add_batch(net, metrics: CorrespondenceMetrics, items) -> None:
+    scan, cad, heatmap, scale, label = stack_samples(items)
+    metrics.add(net(scan, cad), heatmap, scale, label)
 
 
 def validation_samples(dataset: str | Path, split: str = "val", cache: str | Path | None = None) -> Path:
@@ -39,11 +44,10 @@ def evaluate_correspondences(samples: str | Path, weights: str | Path | None = N
             break
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
         if len(items) == batch:
-            metrics.add(net(*_stack(items)[:2]), *_stack(items)[2:])
+            _add_batch(net, metrics, items)
             items = []
     if items:
-        stacked = _stack(items)
-        metrics.add(net(*stacked[:2]), *stacked[2:])
+        _add_batch(net, metrics, items)
     summary = metrics.summary()
     precision, recall = metrics.precision_recall()
     idx = np.linspace(0, len(precision) - 1, min(50, len(precision))).astype(int)

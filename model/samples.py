@@ -139,9 +139,11 @@ def _scan_samples(dataset_root: str, id_scan: str, cads: dict[str, CadInfo], poo
             rows.append((scan.grid_to_world(surface[i][None])[0], pool_keys[rng.integers(len(pool_keys))], None, None, 0, 2))
     # Negatives (2): annotated keypoints with a model of another class.
     if annotated_points:
+        classes = {benchmark_class(cads[k].catid) for k in pool_keys}
+        other_class = {c: [k for k in pool_keys if benchmark_class(cads[k].catid) != c] for c in classes}
         for _ in range(n_pos):
             point, catid = annotated_points[rng.integers(len(annotated_points))]
-            others = [k for k in pool_keys if benchmark_class(cads[k].catid) != benchmark_class(catid)]
+            others = other_class.get(benchmark_class(catid), pool_keys)
             if others:
                 rows.append((point, others[rng.integers(len(others))], None, None, 0, 3))
 

@@ -65,12 +65,13 @@ def _batches(folder: Path, batch: int, seed: int, rotate: bool, symmetry: bool):
                 scan = np.rot90(scan, k=int(rng.integers(4)), axes=(0, 1))
             items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
             if len(items) == batch:
-                yield _stack(items)
+                yield stack_samples(items)
                 items = []
         epoch += 1
 
 
-def _stack(items):
+def stack_samples(items):
+    """A list of (scan, cad, heatmap, scale, label) samples as batched tensors."""
     scan, cad, heat, scale, label = zip(*items)
     return (torch.from_numpy(np.stack(scan)), torch.from_numpy(np.stack(cad)), torch.from_numpy(np.stack(heat)),
             torch.from_numpy(np.stack(scale).astype(np.float32)), torch.tensor(label, dtype=torch.float32))
@@ -95,7 +96,7 @@ def validation_batches(folder: Path, count: int, batch: int = 32):
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
         if len(items) == count:
             break
-    return [_stack(items[i:i + batch]) for i in range(0, len(items), batch)]
+    return [stack_samples(items[i:i + batch]) for i in range(0, len(items), batch)]
 
 
 @torch.no_grad()

@@ -11,8 +11,8 @@ from scan2cad.core import cad_df
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.keypoints import harris_keypoints, keypoints_on_objects
 from scan2cad.core.meshes import MeshData, load_scan_mesh
-from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf, scan_sdf_from_grid, scan_sdf_from_mesh
-from scan2cad.core.voxels import VoxelGrid, read_voxel_grid, write_voxel_grid
+from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf, scan_sdf_from_mesh
+from scan2cad.core.voxels import read_voxel_grid, write_voxel_grid
 from scan2cad.model.samples import heatmap_target, iterate_samples, make_samples, scan_crop
 from scan2cad.synth.dataset import SynthSettings, make_dataset
 from scan2cad.synth.rooms import Room, shell_mesh
@@ -228,7 +228,6 @@ def test_training_samples_from_the_synthetic_dataset(tiny_dataset, tmp_path):
     # The crops are centred on the scan's surface (a fused, noisy one).
     assert np.median(centre_sdf) < 0.03 and np.percentile(centre_sdf, 90) < 0.07
     other = [s for s in iterate_samples(tmp_path / "s", kinds=(3,))]
-    from scan2cad.core.categories import benchmark_class
     assert other and all(s["label"] == 0 for s in other)
 
 
