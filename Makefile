@@ -30,7 +30,7 @@ extension: $(STAMP)
 		"trimesh==$$($(BIN)/python -c 'import trimesh; print(trimesh.__version__)')"
 	$(BIN)/scan2cad extension --out dist --wheels build/wheels
 
-# The shipped network weights (model/weights/), from nothing, in about an hour on 2 cores:
+# The shipped network weights (model/weights/), from nothing, in about 75 minutes on 2 cores:
 # a 40-scene synthetic dataset (CAD library seed 1), its training and validation samples,
 # and a training run of 3000 steps (about 30 minutes). See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
@@ -39,7 +39,7 @@ weights: $(STAMP)
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/val_samples --split val
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
-		--out $(WEIGHTS_WORK)/run --config small --steps 3000 --validate-every 1000
+		--out $(WEIGHTS_WORK)/run --config small --steps 6000 --validate-every 1500
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run/weights.pt model/weights/scan2cad_small.pt
 
 clean:

@@ -17,7 +17,8 @@ negatives are 1 : 2.
 Storage: one compressed shard per scan (``<id_scan>.npz``: crops quantised to int8 in
 units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the distance
 fields of every model the shards refer to, so a DF is stored once, not per sample.
-:func:`iterate_samples` streams them back as float arrays.
+:class:`SampleStore` holds them in memory for training, :func:`iterate_samples` streams them
+back for evaluation.
 """
 from __future__ import annotations
 
@@ -256,11 +257,58 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
     return {f"{r['catid_cad']}_{r['id_cad']}": (r["split"], r["sym"]) for r in json.loads(path.read_text())}
 
 
-# --------------------------------------------------------------------------- streaming
+# --------------------------------------------------------------------------- reading back
+class SampleStore:
+    """Every sample of a samples folder held in memory (int8 crops: 256 KiB a sample), so
+    training can draw batches uniformly from all scans at once. A stream that reads a few
+    shards at a time sees one handful of scans for hundreds of steps, and the network then
+    fits those scans instead of the task (measured: losses rising and falling with that period)."""
+
+    def __init__(self, folder: str | Path, max_gib: float = 16.0):
+        folder = Path(folder)
+        with np.load(folder / "cads.npz") as c:
+            self.keys = [str(k) for k in c["keys"]]
+            self.dfs, self.syms, self.centres = c["dfs"].astype(np.float32), list(c["syms"]), c["centres"]
+        index = {k: i for i, k in enumerate(self.keys)}
+        shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
+        parts: dict[str, list] = {k: [] for k in ("crops", "cad", "kp_cad", "scale", "label", "kind", "truncation")}
+        size = 0
+        for path in shards:
+            with np.load(path) as z:
+                n = len(z["label"])
+                size += z["crops"].nbytes
+                if size > max_gib * 2 ** 30:
+                    raise MemoryError(f"{folder}: the samples need more than {max_gib} GiB in memory; "
+                                      "train on fewer scans or raise the limit")
+                parts["crops"].append(z["crops"])
+                parts["cad"].append(np.array([index[str(k)] for k in z["cad_key"]], dtype=np.int32))
+                for k in ("kp_cad", "scale", "label", "kind"):
+                    parts[k].append(z[k])
+                parts["truncation"].append(np.full(n, float(z["truncation"]), dtype=np.float32))
+        if not shards:
+            raise FileNotFoundError(f"{folder}: no sample shards")
+        for k, v in parts.items():
+            setattr(self, k, np.concatenate(v))
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def sample(self, i: int, symmetric: bool = True) -> dict:
+        """Sample ``i`` as float arrays, like :func:`iterate_samples` yields them."""
+        c, label = int(self.cad[i]), int(self.label[i])
+        sym = self.syms[c] if symmetric else "__SYM_NONE"
+        heat = (heatmap_target(self.kp_cad[i].astype(np.float64), sym, self.centres[c]) if label
+                else np.zeros((DF_DIM,) * 3, dtype=np.float32))
+        return {"scan": dequantise(self.crops[i], float(self.truncation[i])), "cad": self.dfs[c], "heatmap": heat,
+                "scale": np.nan_to_num(self.scale[i]), "label": label, "kind": int(self.kind[i]),
+                "cad_key": self.keys[c]}
+
+
 def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,
                     kinds: tuple[int, ...] | None = None, symmetric: bool = True):
     """Stream samples as dicts of float arrays: scan (64^3, metres), cad (32^3, voxel units),
-    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time and mixed.
+    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time (little memory;
+    for evaluation, where order does not matter; training draws from a :class:`SampleStore`).
     ``symmetric=False`` leaves the symmetric copies out of the heatmap targets (an ablation)."""
     folder = Path(folder)
     with np.load(folder / "cads.npz") as c:

@@ -1,8 +1,8 @@
 """Training the correspondence network: ``scan2cad train --data SAMPLES --out RUN_DIR``.
 
-- Data: shards of ``scan2cad samples``, streamed and shuffled, with the scan crop turned by a
-  random multiple of 90 degrees about the vertical axis (an exact grid rotation; targets in
-  CAD space do not change).
+- Data: the shards of ``scan2cad samples``, all held in memory and drawn from uniformly
+  (each epoch a seeded permutation), with the scan crop turned by a random multiple of 90
+  degrees about the vertical axis (an exact grid rotation; targets in CAD space do not change).
 - Optimiser: AdamW, learning rate 1e-3 halved at 50 % and 75 % of the steps (a step schedule as
   in the paper). The paper's SGD (momentum 0.9, lr 0.01) is ``--optimizer sgd``; in the few
   thousand steps a CPU session affords, Adam reaches a far lower loss.
@@ -30,7 +30,7 @@ from ..core.progress import Progress
 from .losses import LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
 from .network import CONFIGS, CadDecoder, CorrespondenceNet
-from .samples import iterate_samples
+from .samples import SampleStore, iterate_samples
 from .weights import save_weights
 
 
@@ -53,21 +53,23 @@ class TrainSettings:
     max_minutes: float | None = None
 
 
-def _batches(folder: Path, batch: int, seed: int, rotate: bool, symmetry: bool):
-    """Endless batches (epoch after epoch, each shuffled with its own seed) as torch tensors."""
-    epoch = 0
+def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0):
+    """Endless batches drawn from all samples at once (each epoch its own seeded permutation),
+    as torch tensors, starting at batch ``start_step`` of that sequence (for resuming)."""
+    per_epoch = len(store) // batch
+    step = start_step
     while True:
-        rng = np.random.default_rng([seed, epoch])
-        items = []
-        for s in iterate_samples(folder, shuffle=True, seed=seed * 1000 + epoch, symmetric=symmetry):
-            scan = s["scan"]
-            if rotate:
-                scan = np.rot90(scan, k=int(rng.integers(4)), axes=(0, 1))
-            items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
-            if len(items) == batch:
-                yield stack_samples(items)
-                items = []
-        epoch += 1
+        epoch, within = divmod(step, per_epoch)
+        order = np.random.default_rng([seed, epoch]).permutation(len(store))
+        turns = np.random.default_rng([seed, epoch, 1]).integers(4, size=len(store))
+        for b in range(within, per_epoch):
+            items = []
+            for i in order[b * batch:(b + 1) * batch]:
+                s = store.sample(int(i), symmetric=symmetry)
+                scan = np.rot90(s["scan"], k=int(turns[i]), axes=(0, 1)) if rotate else s["scan"]
+                items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
+            yield stack_samples(items)
+            step += 1
 
 
 def stack_samples(items):
@@ -183,9 +185,12 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
     val_folder = Path(val_samples) if val_samples else None
     val = validation_batches(val_folder, settings.val_samples) if val_folder else None
 
-    stream = _prefetch(_batches(samples, settings.batch, settings.seed, True, settings.symmetry))
-    for _ in range(step):  # the same batches as an uninterrupted run would see next
-        next(stream)
+    # Resuming starts the batch sequence where the checkpoint left it: the same batches as an
+    # uninterrupted run would see next.
+    store = SampleStore(samples)
+    if len(store) < settings.batch:
+        raise ValueError(f"{samples}: {len(store)} samples, fewer than one batch of {settings.batch}")
+    stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step))
     bar = Progress(settings.steps - step, "train") if progress else None
     started = time.perf_counter()
     new_log = not log_path.is_file()

@@ -12,7 +12,8 @@ from scan2cad.model.inference import Predictor, otsu_threshold
 from scan2cad.model.losses import correspondence_loss
 from scan2cad.model.metrics import CorrespondenceMetrics
 from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, multiply_adds
-from scan2cad.model.train import TrainSettings, train
+from scan2cad.model.samples import SampleStore
+from scan2cad.model.train import TrainSettings, _batches, train
 
 
 @pytest.mark.parametrize("name", ["small", "paper"])
@@ -115,6 +116,19 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
     b, _ = weights_io.load_weights(run / "weights.pt")
     for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         assert torch.equal(x, y), k  # the same seed, the same run
+
+
+def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
+    store = SampleStore(tiny_samples / "samples")
+    whole = _batches(store, 4, 0, True, True)
+    first = [next(whole) for _ in range(len(store) // 4 + 2)]  # into the second epoch
+    resumed = _batches(store, 4, 0, True, True, start_step=len(first) - 3)
+    for a, b in zip(first[-3:], [next(resumed) for _ in range(3)]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    # One epoch visits every sample once: its scan crops (before rotation) sum to the store's.
+    unrotated = _batches(store, 1, 0, False, True)
+    total = sum(float(next(unrotated)[0].double().sum()) for _ in range(len(store)))
+    assert total == pytest.approx(sum(float(store.sample(i)["scan"].astype(np.float64).sum()) for i in range(len(store))))
 
 
 def test_weights_load_without_pickle_and_are_checked(tmp_path):

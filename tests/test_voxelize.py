@@ -13,7 +13,7 @@ from scan2cad.core.keypoints import harris_keypoints, keypoints_on_objects
 from scan2cad.core.meshes import MeshData, load_scan_mesh
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf, scan_sdf_from_mesh
 from scan2cad.core.voxels import read_voxel_grid, write_voxel_grid
-from scan2cad.model.samples import heatmap_target, iterate_samples, make_samples, scan_crop
+from scan2cad.model.samples import SampleStore, heatmap_target, iterate_samples, make_samples, scan_crop
 from scan2cad.synth.dataset import SynthSettings, make_dataset
 from scan2cad.synth.rooms import Room, shell_mesh
 
@@ -229,6 +229,14 @@ def test_training_samples_from_the_synthetic_dataset(tiny_dataset, tmp_path):
     assert np.median(centre_sdf) < 0.03 and np.percentile(centre_sdf, 90) < 0.07
     other = [s for s in iterate_samples(tmp_path / "s", kinds=(3,))]
     assert other and all(s["label"] == 0 for s in other)
+    # The in-memory store used for training holds the very same samples.
+    store = SampleStore(tmp_path / "s")
+    assert len(store) == report["samples"]
+    streamed = {(s["cad_key"], s["scan"].tobytes()): s for s in iterate_samples(tmp_path / "s", shuffle=False)}
+    for i in range(0, len(store), 7):
+        s = store.sample(i)
+        twin = streamed[(s["cad_key"], s["scan"].tobytes())]
+        assert s["label"] == twin["label"] and np.array_equal(s["heatmap"], twin["heatmap"])
 
 
 def test_stages_run_on_a_real_format_scan_mesh():
