@@ -32,7 +32,7 @@ extension: $(STAMP)
 
 # The shipped network weights (model/weights/), from nothing, in about 75 minutes on 2 cores:
 # a 40-scene synthetic dataset (CAD library seed 1), its training and validation samples,
-# and a training run of 3000 steps (about 30 minutes). See model/README.md for the figures of the shipped run.
+# and a training run of 6000 steps (about an hour). See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 40 --seed 1 --no-vox
