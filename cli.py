@@ -124,6 +124,73 @@ def _cmd_eval_correspondences(args) -> int:
     return 0
 
 
+def _cad_set(args):
+    """The CAD models of --cad-dir, --cads or --pool/--library."""
+    from .core.cad_sets import cads_from_files, cads_from_library, random_pool
+
+    chosen = [bool(args.cad_dir), bool(args.cads), args.pool is not None]
+    if sum(chosen) != 1:
+        raise ValueError("give exactly one CAD source: --cad-dir DIR, --cads FILE... or --pool N --library DIR")
+    if args.cad_dir:
+        return cads_from_library(args.cad_dir)
+    if args.cads:
+        return cads_from_files(args.cads)
+    if not args.library:
+        raise ValueError("--pool N needs --library DIR (a ShapeNet-layout folder to draw the models from)")
+    return random_pool(args.library, args.pool, seed=args.seed)
+
+
+def _stage_printer(label: str):
+    def report(stage: str, fraction: float) -> None:
+        print(f"{label}: {stage} done ({100 * fraction:.0f} %)", file=sys.stderr, flush=True)
+    return report
+
+
+def _cmd_align(args) -> int:
+    from .core.pipeline import PipelineSettings, align_scene
+    from .core.results import write_predictions_csv, write_result_json
+    from .model.inference import Predictor
+
+    settings = PipelineSettings(scan_units=args.units)
+    settings.prune.max_objects = args.max_objects
+    cads = _cad_set(args)
+    predictor = Predictor(weights=args.weights, device=args.device)
+    id_scan = args.id or Path(args.scan).stem.replace("_vh_clean_2", "")
+    result = align_scene(args.scan, cads, predictor, settings, id_scan=id_scan, progress=_stage_printer(id_scan))
+    write_result_json(args.out, result)
+    print(f"{id_scan}: {len(result.alignments)} CAD models placed ({len(cads)} tested, {result.info['keypoints']} "
+          f"keypoints, {result.info['pairs_kept']} pairs kept) in {sum(result.info['seconds'].values()):.1f} s; "
+          f"wrote {args.out}")
+    if args.csv:
+        write_predictions_csv(args.csv, result.alignments)
+        print(f"wrote {args.csv}")
+    if args.glb or args.png:
+        try:
+            from .blender.batch import write_result_scene
+        except ImportError:
+            raise ValueError("--glb and --png need the bpy module (pip install bpy==5.0.1) or Blender") from None
+        outputs = write_result_scene(result, args.scan, args.glb, args.png, with_scan=args.with_scan)
+        for kind, path in outputs.items():
+            print(f"wrote {path}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .bench.pipeline import run_bench
+
+    predictor = None
+    if not args.oracle:
+        from .model.inference import Predictor
+
+        predictor = Predictor(weights=args.weights, device=args.device)
+    report = run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
+                       seed=args.seed, command="scan2cad " + " ".join(sys.argv[1:]),
+                       label="oracle correspondences" if args.oracle else "scan2cad")
+    print((Path(args.out) / "report.md").read_text())
+    print(f"report: {Path(args.out) / 'report.json'}")
+    return 0
+
+
 def _split_ids(data, split: str | None) -> list[str]:
     if not split:
         return list(data.annotations())
@@ -241,6 +308,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="evaluate only the first N samples")
     p.add_argument("--json", help="write the figures (and the PR curve) to this JSON file")
     p.set_defaults(func=_cmd_eval_correspondences)
+
+    p = sub.add_parser("align", help="align CAD models to a scan: posed models as JSON, CSV, .glb and a picture",
+                       description="Voxelise the scan, detect Harris keypoints, predict correspondences with the network, "
+                                   "solve 9-DoF poses and prune them against the scan's observed space. The CAD set is a "
+                                   "ShapeNet-layout folder, files chosen by hand, or a random pool from a library.")
+    p.add_argument("--scan", required=True, help="scan mesh (.ply/.obj/.glb, metres, +Z up) or release volume (.vox)")
+    p.add_argument("--cad-dir", help="ShapeNet-layout folder (<catid>/<id>/models/model_normalized.obj): all its models")
+    p.add_argument("--cads", nargs="+", help="CAD files chosen by hand (category = folder name unless ShapeNet layout)")
+    p.add_argument("--pool", type=int, help="a random pool of N models from --library (the unconstrained setting)")
+    p.add_argument("--library", help="ShapeNet-layout library for --pool")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+    p.add_argument("--out", required=True, help="result JSON (poses, scores, timings)")
+    p.add_argument("--csv", help="also write the alignments as a Scan2CAD benchmark CSV")
+    p.add_argument("--glb", help="also write the clean scene as .glb (needs the bpy module)")
+    p.add_argument("--with-scan", action="store_true", help="include the scan mesh in the .glb")
+    p.add_argument("--png", help="also render a preview picture (needs the bpy module)")
+    p.add_argument("--units", default="m", choices=["m", "cm", "mm"], help="unit of the scan mesh's numbers (default m)")
+    p.add_argument("--id", help="scan id written in the result (default: from the file name)")
+    p.add_argument("--max-objects", type=int, help="place at most this many models")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu; cuda where torch sees a GPU)")
+    p.set_defaults(func=_cmd_align)
+
+    p = sub.add_parser("bench", help="run the pipeline on a dataset's scenes and score it with the official rules",
+                       description="Align every scene (of --split) with its own CAD set (cad_appearances) or a random "
+                                   "pool, write official CSVs to OUT/predictions/, score them, and write a report: "
+                                   "per-class table, class and instance averages, time per scene and stage, peak memory, "
+                                   "plots (report.json, report.md, thresholds.png, stages.png).")
+    p.add_argument("--data", required=True, help="dataset folder (full_annotations.json, scans/, shapenet/)")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--split", help="train, val or test (default: every annotated scene)")
+    p.add_argument("--scenes", type=int, help="only the first K scenes")
+    p.add_argument("--pool", type=int, help="a random pool of N library models per scene instead of its own CAD set")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pools (default 0)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--oracle", action="store_true",
+                   help="use ground-truth correspondences instead of the network (measures alignment and pruning alone)")
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("bench-stages", help="benchmark voxelisation, CAD distance fields and keypoints",
                        description="Time and peak memory of voxelising a simulated 10 m x 10 m x 3 m scan mesh, of "

@@ -69,6 +69,27 @@ def run(args) -> dict:
     return {"objects": len(placed), "outputs": outputs, "seconds": time.perf_counter() - started}
 
 
+def write_result_scene(result, scan_mesh: str | Path | None, glb: str | Path | None = None,
+                       png: str | Path | None = None, with_scan: bool = False, size: tuple[int, int] = (960, 720),
+                       library=None) -> dict:
+    """A fresh scene of the scan and the result's placed models, written to .glb and/or .png."""
+    import bpy
+
+    from . import scene
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with scene.scene_transaction():
+        if scan_mesh is not None and Path(scan_mesh).suffix.lower() in (".ply", ".obj", ".glb", ".gltf"):
+            scene.import_scan(scan_mesh, result.id_scan or Path(scan_mesh).stem)
+        scene.place_alignments(result.alignments, library)
+    outputs = {}
+    if glb and result.alignments:
+        outputs["glb"] = str(scene.export_glb(glb, with_scan=with_scan))
+    if png:
+        outputs["png"] = str(scene.render_preview(png, *size))
+    return outputs
+
+
 def main(argv: list[str] | None = None, prog: str = "batch.py") -> int:
     from ..core.errors import FormatError
 

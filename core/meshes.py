@@ -64,16 +64,29 @@ def load_mesh(path: str | Path, gltf_to_z_up: bool = False) -> MeshData:
     return MeshData(vertices, faces, colors)
 
 
-def load_scan_mesh(path: str | Path) -> MeshData:
-    """A scan mesh in scan coordinates (metres, +Z up), checked for a plausible unit."""
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+MIN_SCAN_EXTENT_M = 0.1
+
+
+def load_scan_mesh(path: str | Path, units: str = "m") -> MeshData:
+    """A scan mesh in scan coordinates (metres, +Z up), checked for a plausible unit.
+
+    ``units``: what the file's numbers are in ("m", "cm" or "mm"); they are converted to metres."""
     path = Path(path)
     if path.suffix.lower() not in SCAN_SUFFIXES:
         raise FormatError(path, "", f"unsupported scan type {path.suffix!r} (use one of {', '.join(SCAN_SUFFIXES)})")
+    if units not in UNITS:
+        raise ValueError(f"unknown unit {units!r}: use one of {', '.join(UNITS)}")
     mesh = load_mesh(path, gltf_to_z_up=True)
+    mesh.vertices *= UNITS[units]
     extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     if extent > MAX_SCAN_EXTENT_M:
-        raise FormatError(path, "vertices", f"the scan spans {extent:.0f} units; scans must be in metres "
-                                            f"(this looks like centimetres or millimetres: scale it by 0.01 or 0.001)")
+        # The unit that makes it room-sized (a diagonal of a metre or more) is the likely one.
+        guess = "millimetres" if extent * UNITS["mm"] >= 1.0 else "centimetres"
+        raise FormatError(path, "vertices", f"the scan spans {extent:.0f} m, too big for a room: it looks like {guess} "
+                                            f"(convert it, or give its unit: --units {guess[0]}m)")
+    if extent < MIN_SCAN_EXTENT_M:
+        raise FormatError(path, "vertices", f"the scan spans only {extent:.3f} m: a degenerate scan, or not in metres")
     return mesh
 
 

@@ -271,22 +271,28 @@ class SampleStore:
             self.dfs, self.syms, self.centres = c["dfs"].astype(np.float32), list(c["syms"]), c["centres"]
         index = {k: i for i, k in enumerate(self.keys)}
         shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
-        parts: dict[str, list] = {k: [] for k in ("crops", "cad", "kp_cad", "scale", "label", "kind", "truncation")}
-        size = 0
-        for path in shards:
+        if not shards:
+            raise FileNotFoundError(f"{folder}: no sample shards")
+        counts = []
+        for path in shards:  # sizes first (one small member per shard), so crops are copied once
             with np.load(path) as z:
-                n = len(z["label"])
-                size += z["crops"].nbytes
-                if size > max_gib * 2 ** 30:
-                    raise MemoryError(f"{folder}: the samples need more than {max_gib} GiB in memory; "
-                                      "train on fewer scans or raise the limit")
-                parts["crops"].append(z["crops"])
+                counts.append(len(z["label"]))
+        total = sum(counts)
+        need = total * PADDED ** 3 / 2 ** 30
+        if need > max_gib:
+            raise MemoryError(f"{folder}: the samples need {need:.1f} GiB in memory, more than {max_gib} GiB; "
+                              "train on fewer scans or raise the limit")
+        self.crops = np.empty((total, PADDED, PADDED, PADDED), dtype=np.int8)
+        parts: dict[str, list] = {k: [] for k in ("cad", "kp_cad", "scale", "label", "kind", "truncation")}
+        start = 0
+        for path, n in zip(shards, counts):
+            with np.load(path) as z:
+                self.crops[start:start + n] = z["crops"]
                 parts["cad"].append(np.array([index[str(k)] for k in z["cad_key"]], dtype=np.int32))
                 for k in ("kp_cad", "scale", "label", "kind"):
                     parts[k].append(z[k])
                 parts["truncation"].append(np.full(n, float(z["truncation"]), dtype=np.float32))
-        if not shards:
-            raise FileNotFoundError(f"{folder}: no sample shards")
+            start += n
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
 

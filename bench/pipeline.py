@@ -1,0 +1,164 @@
+"""``scan2cad bench``: the whole pipeline on every scene of a dataset, scored by the official rules.
+
+Per scene: the CAD set (the scene's own models from cad_appearances, each allowed as many
+placements as it appears, or a seeded random pool of N models of the dataset's library),
+the pipeline, the official CSV under ``OUT/predictions/`` and the result JSON under
+``OUT/results/``. Then ``scan2cad evaluate``'s scoring over all scenes, and a report:
+``report.json`` (the figures, per-stage times, peak memory, the command and the machine),
+``report.md`` (the same as tables), ``thresholds.png`` (accuracy against each threshold) and
+``stages.png`` (time per stage). Without a predictor, ground-truth correspondences stand in
+for the network (:mod:`.oracle`), which measures alignment and pruning alone.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.cad_sets import library_symmetries, random_pool
+from ..core.datasets import Dataset
+from ..core.evaluate import compute_errors, evaluate, format_table, threshold_sweep
+from ..core.fileio import write_json
+from ..core.pipeline import STAGES, CadModel, PipelineSettings, align_scene, load_cad_model
+from ..core.plots import plot_threshold_sweeps
+from ..core.progress import Progress
+from ..core.results import read_predictions_csv, write_predictions_csv, write_result_json
+from ..core.scan_sdf import scan_vox_path
+
+
+def machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
+
+
+def _peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def scene_cads(data: Dataset, id_scan: str, pool: int | None, seed: int, index: int) -> list[CadModel]:
+    """The scene's own CAD set (capped by appearances) or a random pool from the dataset's library."""
+    if pool is not None:
+        return random_pool(data.shapenet_root, pool, seed=seed * 100_003 + index,
+                           symmetries=_annotated_symmetries(data))
+    counts = data.appearances().get(id_scan, {})
+    syms = {m.key: m.sym for m in data.annotation(id_scan).models}
+    library = data.library()
+    return [load_cad_model(library.get(*key.split("_", 1)).path, *key.split("_", 1), syms.get(key, "__SYM_NONE"), count)
+            for key, count in counts.items()]
+
+
+def _annotated_symmetries(data: Dataset) -> dict[str, str]:
+    syms = library_symmetries(data.shapenet_root)
+    for scan in data.annotations().values():
+        syms.update({m.key: m.sym for m in scan.models})
+    return syms
+
+
+def _scan_input(data: Dataset, id_scan: str) -> Path:
+    vox = scan_vox_path(data.scans_root, id_scan)
+    return vox if vox.is_file() else data.scan_mesh_path(id_scan)
+
+
+def _spread(values: list[float]) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    if not len(v):
+        return {"median": None, "min": None, "max": None}
+    return {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
+            "p90": float(np.percentile(v, 90))}
+
+
+def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str | None = None, scenes: int | None = None,
+              pool: int | None = None, seed: int = 0, settings: PipelineSettings | None = None,
+              command: str = "", label: str = "scan2cad", progress: bool = True) -> dict:
+    data = Dataset(data_dir)
+    out = Path(out)
+    settings = settings or PipelineSettings()
+    if split:
+        path = data.root / "splits" / f"{split}.txt"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no split list")
+        ids = path.read_text().split()
+    else:
+        ids = list(data.annotations())
+    ids = ids[:scenes] if scenes else ids
+    if not ids:
+        raise ValueError(f"{data.root}: no scenes to run")
+    (out / "predictions").mkdir(parents=True, exist_ok=True)
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    bar = Progress(len(ids), "bench") if progress else None
+    per_scene = []
+    for index, id_scan in enumerate(ids):
+        started = time.perf_counter()
+        cads = scene_cads(data, id_scan, pool, seed, index)
+        cad_seconds = time.perf_counter() - started
+        scene_predictor = predictor
+        if scene_predictor is None:  # ground-truth correspondences (bench --oracle)
+            from .oracle import OraclePredictor
+
+            scene_predictor = OraclePredictor(data.annotation(id_scan), [c.key for c in cads])
+        result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
+        write_predictions_csv(out / "predictions" / f"{id_scan}.csv", result.alignments)
+        write_result_json(out / "results" / f"{id_scan}.json", result)
+        stages = {"cad_models": cad_seconds, **result.info["seconds"]}
+        per_scene.append({"id_scan": id_scan, "seconds": sum(stages.values()), "stages": stages,
+                          "placed": len(result.alignments), "cad_models": len(cads),
+                          "keypoints": result.info["keypoints"], "pairs_kept": result.info["pairs_kept"]})
+        if bar:
+            bar.update(note=f"{id_scan}: {len(result.alignments)} placed, {per_scene[-1]['seconds']:.1f} s")
+
+    annotations = {i: data.annotation(i) for i in ids}
+    predictions = {i: read_predictions_csv(out / "predictions" / f"{i}.csv") for i in ids}
+    appearances = data.appearances()
+    evaluation = evaluate(annotations, predictions, appearances)
+    sweep = threshold_sweep(compute_errors(annotations, predictions, appearances))
+    plot_threshold_sweeps({label: sweep}, out / "thresholds.png")
+    _plot_stages(per_scene, out / "stages.png")
+    report = {
+        "instance_average": evaluation.instance_average, "class_average": evaluation.class_average,
+        "per_class": evaluation.per_class, "per_class_counts": evaluation.per_class_counts,
+        "n_scenes": len(ids), "n_objects": evaluation.n_objects, "n_correct": evaluation.n_correct,
+        "cad_set": f"random pool of {pool}" if pool is not None else "the scene's own (cad_appearances)",
+        "time_per_scene_s": _spread([s["seconds"] for s in per_scene]),
+        "time_per_stage_s": {st: _spread([s["stages"][st] for s in per_scene]) for st in ("cad_models", *STAGES)},
+        "peak_memory_mb": _peak_memory_mb(), "placed_per_scene": _spread([s["placed"] for s in per_scene]),
+        "scenes": per_scene, "data": str(data.root), "split": split, "command": command or " ".join(sys.argv),
+        "machine": machine(), "threshold_sweep": {k: [v[0].tolist(), v[1].tolist()] for k, v in sweep.items()},
+    }
+    write_json(out / "report.json", report, indent=1)
+    (out / "report.md").write_text(_markdown(report, evaluation))
+    return report
+
+
+def _markdown(report: dict, evaluation) -> str:
+    t, stages = report["time_per_scene_s"], report["time_per_stage_s"]
+    lines = [f"# scan2cad bench: {report['n_scenes']} scenes of {report['data']}"
+             + (f" (split {report['split']})" if report["split"] else ""), "",
+             f"Command: `{report['command']}`  ", f"Machine: {report['machine']}  ",
+             f"CAD set: {report['cad_set']}", "", format_table(evaluation), "",
+             "| time per scene (s) | median | min | max |", "|---|---|---|---|",
+             f"| whole pipeline | {t['median']:.1f} | {t['min']:.1f} | {t['max']:.1f} |"]
+    lines += [f"| {name} | {v['median']:.2f} | {v['min']:.2f} | {v['max']:.2f} |" for name, v in stages.items()]
+    lines += ["", f"Peak memory: {report['peak_memory_mb']:.0f} MB (the whole benchmark process).", ""]
+    return "\n".join(lines)
+
+
+def _plot_stages(per_scene: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(per_scene[0]["stages"])
+    values = [[s["stages"][n] for s in per_scene] for n in names]
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    ax.boxplot(values, vert=False)
+    ax.set_yticks(range(1, len(names) + 1), names)
+    ax.set_xlabel("seconds per scene")
+    ax.set_title(f"Time per stage over {len(per_scene)} scenes")
+    ax.grid(alpha=0.3, axis="x")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,253 @@
+"""9-DoF poses from correspondence heatmaps (paper section 6, "Variational Optimization").
+
+For one CAD model the network gives N (scan point p_j, heatmap H_j over the CAD's 32^3 grid)
+pairs. A pose x_scan = t + R (s * x_cad) is good when each scan point, taken into the CAD
+grid by its inverse, lands where its heatmap is high:
+
+    E(R, t, s) = sum_j (1 - H_j(vox(s^-1 R^T (p_j - t))))^2 + lambda * |log s - log s0|^2
+
+with trilinear heatmap look-ups. E is minimised by Levenberg-Marquardt over an incremental
+9-vector (rotation in so(3) through the exponential map, translation, log scale) on a
+3-level heatmap pyramid, coarse to fine (coarse levels have gradients far from the peaks).
+Restarts begin at each kept scan point (the CAD origin placed so that p_j lands on its
+heatmap's peak) at a few headings, with the predicted scale; every restart gives a
+candidate, so one model can be placed several times in a room.
+
+All restarts of all models are solved together as one batch (torch), not in a Python loop.
+Heatmaps are normalised to a peak of 1 before solving, so every correspondence weighs the
+same and the scale prior means the same for every model whatever the network's confidence.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .cad_df import DF_DIM, DF_GRID2WORLD, DF_VOXEL
+from .geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat
+
+# CAD frame (+Y up) to scan frame (+Z up), the rotation of an upright object at heading 0.
+UPRIGHT = Z_UP_TO_Y_UP[:3, :3].T.copy()
+
+
+@dataclass
+class AlignSettings:
+    levels: int = 3                      # heatmap pyramid: 32^3, 16^3, 8^3
+    iterations: int = 12                 # LM steps per pyramid level
+    headings: int = 4                    # initial headings per restart (turns about the vertical)
+    max_restarts: int = 24               # scan points used as restarts per model (best compatibility first)
+    scale_prior: float = 1.0             # lambda, on log scale relative to the predicted scale
+    upright: bool = True                 # rotate about the scan's vertical only (gravity-aligned scans)
+    damping: float = 1e-2                # initial LM damping (relative to the diagonal)
+
+
+@dataclass
+class ModelCorrespondences:
+    """The kept pairs of one CAD model."""
+
+    points: np.ndarray          # (N, 3) scan points
+    heatmaps: np.ndarray        # (N, 32, 32, 32) over the CAD grid
+    scales: np.ndarray          # (N, 3) predicted per-axis scale
+    compatibility: np.ndarray   # (N,) compatibility of each pair
+
+
+@dataclass
+class Candidate:
+    model: int                  # index of the model in the list given to :func:`align_models`
+    pose: Pose                  # raw CAD frame -> scan
+    energy: float               # final E (heatmap part) over the model's pairs
+    support: int                # pairs whose point lands where its heatmap is at least 0.5
+    compatibility: float        # mean compatibility of the supporting pairs
+    figures: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- heatmaps
+def heatmap_pyramid(heatmaps: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """[(P, 1, G, G, G) for G = 32, 16, 8 ...], each heatmap normalised to a peak of 1."""
+    out, h = [], heatmaps[:, None].float()
+    for level in range(levels):
+        if level:
+            h = F.avg_pool3d(h, 2)
+        out.append(h / h.flatten(1).amax(1).clamp_min(1e-12)[:, None, None, None, None])
+    return out
+
+
+# The look-up points for a value and its central differences: v, v -+ half a voxel on each axis.
+_OFFSETS = torch.tensor([[0, 0, 0], [-.5, 0, 0], [.5, 0, 0], [0, -.5, 0], [0, .5, 0], [0, 0, -.5], [0, 0, .5]])
+
+
+def _sample(volumes: torch.Tensor, v: torch.Tensor, with_gradient: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Trilinear look-ups of ``volumes`` (P, 1, G, G, G) at voxel coordinates ``v`` (P, K, 3)
+    (voxel centres at integers, axes in array order), zero outside the grid: values (P, K) and,
+    if asked, gradients (P, K, 3) by central differences over one voxel."""
+    g = volumes.shape[-1]
+    pts = v[:, :, None] + _OFFSETS if with_gradient else v[:, :, None]         # (P, K, O, 3)
+    grid = (2 * pts / (g - 1) - 1).flip(-1)  # grid_sample wants (x, y, z) = (last, middle, first) axis
+    looked = F.grid_sample(volumes, grid[:, :, :, None, :], mode="bilinear", padding_mode="zeros",
+                           align_corners=True)[:, 0, :, :, 0]                   # (P, K, O)
+    if not with_gradient:
+        return looked[..., 0], None
+    return looked[..., 0], looked[..., 2::2] - looked[..., 1::2]
+
+
+# --------------------------------------------------------------------------- rotations
+def _hat(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) cross-product matrices."""
+    z = torch.zeros_like(w[..., 0])
+    return torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1), torch.stack([w[..., 2], z, -w[..., 0]], -1),
+                        torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def _exp_so3(w: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.matrix_exp(_hat(w))
+
+
+def _yaw(angles: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    R = np.zeros((len(angles), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1
+    return R
+
+
+# --------------------------------------------------------------------------- the solver
+class _Problem:
+    """All restarts of all models: restart k of model m has pose (R, t, log s)[m, k], and each
+    pair p of model m contributes one residual to every restart of m. Arrays are laid out
+    pair-major, (P, K, ...), so each heatmap is sampled at the K points of its model's restarts
+    in one grid_sample call, and the normal equations are summed per restart with index_add."""
+
+    def __init__(self, models: list[ModelCorrespondences], settings: AlignSettings):
+        self.settings = settings
+        self.n_models = len(models)
+        counts = [len(m.points) for m in models]
+        self.pair_model = torch.from_numpy(np.concatenate([np.full(n, i) for i, n in enumerate(counts)]))
+        # Each pair's slot in a (models, most pairs) layout, for the per-restart normal equations.
+        self.pair_slot = torch.from_numpy(np.concatenate([np.arange(n) for n in counts]))
+        self.most_pairs = max(counts)
+        self.points = torch.from_numpy(np.concatenate([m.points for m in models]).astype(np.float32))
+        heat = torch.from_numpy(np.concatenate([m.heatmaps for m in models]).astype(np.float32))
+        self.pyramid = heatmap_pyramid(heat, settings.levels)
+
+    def _per_restart(self, values: torch.Tensor) -> torch.Tensor:
+        """Sum (P, K, ...) over the pairs of each model: (M, K, ...)."""
+        out = torch.zeros((self.n_models, *values.shape[1:]), dtype=values.dtype)
+        return out.index_add_(0, self.pair_model, values)
+
+    def residuals(self, R, t, logs, level: int, with_jacobian: bool):
+        """Residuals (P, K) = 1 - H_p(pose_k(p)), and their Jacobian (P, K, 9) in (rotation,
+        translation, log scale) increments."""
+        pm = self.pair_model
+        Rp, inv_s = R[pm], torch.exp(-logs)[pm]
+        q = self.points[:, None] - t[pm]                                     # (P, K, 3)
+        x = torch.einsum("pkji,pkj->pki", Rp, q) * inv_s                     # s^-1 R^T (p - t), CAD frame
+        to_grid = 1.0 / (DF_VOXEL * 2 ** level)
+        origin = torch.from_numpy(DF_GRID2WORLD[:3, 3]).float()
+        shift = (2 ** level - 1) / 2 / 2 ** level                          # centre of a pooled voxel
+        value, grad = _sample(self.pyramid[level], (x - origin) * to_grid - shift, with_jacobian)
+        r = 1 - value
+        if not with_jacobian:
+            return r, None
+        dv = -grad * to_grid                                                 # d r / d x, (P, K, 3)
+        u = torch.einsum("pkji,pki->pkj", Rp, dv * inv_s)                  # d r / d q = dv s^-1 R^T
+        # x = s^-1 R^T (q - w x q) after a turn w about the CAD origin: d r / d w = u [q]x = u x q.
+        J = torch.cat([torch.linalg.cross(u, q), -u, -dv * x], dim=-1)
+        if self.settings.upright:
+            J[..., 0:2] = 0                                                  # no tilt: yaw about scan +Z only
+        return r, J
+
+    def normal_equations(self, J, r):
+        """J^T J (M, K, 9, 9) and J^T r (M, K, 9) of each restart, over its model's pairs."""
+        padded = torch.zeros((self.n_models, self.most_pairs, *J.shape[1:]), dtype=J.dtype)
+        padded[self.pair_model, self.pair_slot] = J
+        res = torch.zeros((self.n_models, self.most_pairs, r.shape[1]), dtype=r.dtype)
+        res[self.pair_model, self.pair_slot] = r
+        return torch.einsum("mnki,mnkj->mkij", padded, padded), torch.einsum("mnki,mnk->mki", padded, res)
+
+    def cost(self, r, logs, logs0):
+        return self._per_restart(r ** 2) + self.settings.scale_prior * ((logs - logs0) ** 2).sum(-1)
+
+    def solve(self, R, t, logs):
+        """LM from the starts (M, K, ...), coarse to fine; returns the final poses and residuals."""
+        s = self.settings
+        logs0 = logs.clone()
+        eye = torch.eye(3)
+        for level in reversed(range(s.levels)):
+            mu = torch.full(t.shape[:2], s.damping)
+            r, J = self.residuals(R, t, logs, level, True)
+            cost = self.cost(r, logs, logs0)
+            for _ in range(s.iterations):
+                JtJ, Jtr = self.normal_equations(J, r)
+                JtJ[..., 6:, 6:] += s.scale_prior * eye
+                Jtr[..., 6:] += s.scale_prior * (logs - logs0)
+                diag = torch.diagonal(JtJ, dim1=-2, dim2=-1)
+                damped = (JtJ + torch.diag_embed(mu[..., None] * diag + 1e-6)).double()
+                step = -torch.linalg.solve(damped, Jtr.double()[..., None])[..., 0].float()
+                R_new = _exp_so3(step[..., :3]) @ R
+                t_new, logs_new = t + step[..., 3:6], logs + step[..., 6:]
+                r_new, J_new = self.residuals(R_new, t_new, logs_new, level, True)
+                cost_new = self.cost(r_new, logs_new, logs0)
+                better = cost_new < cost
+                R = torch.where(better[..., None, None], R_new, R)
+                t = torch.where(better[..., None], t_new, t)
+                logs = torch.where(better[..., None], logs_new, logs)
+                pb = better[self.pair_model]
+                r = torch.where(pb, r_new, r)
+                J = torch.where(pb[..., None], J_new, J)
+                cost = torch.where(better, cost_new, cost)
+                mu = torch.where(better, mu / 3, mu * 4).clamp(1e-6, 1e6)
+        r, _ = self.residuals(R, t, logs, 0, False)
+        return R, t, logs, r
+
+
+def _starts(models: list[ModelCorrespondences], settings: AlignSettings):
+    """Initial poses (M, K, ...): per model, its best scan points (by compatibility), each at a
+    few headings, the CAD origin placed so that the point lands on the peak of its heatmap;
+    models with fewer points repeat their last start (``valid`` marks the real ones)."""
+    headings = 2 * np.pi * np.arange(settings.headings) / settings.headings
+    rotations = _yaw(headings) @ UPRIGHT
+    k = settings.headings * min(settings.max_restarts, max(len(m.points) for m in models))
+    R = np.zeros((len(models), k, 3, 3))
+    t = np.zeros((len(models), k, 3))
+    logs = np.zeros((len(models), k, 3))
+    valid = np.zeros((len(models), k), dtype=bool)
+    for i, m in enumerate(models):
+        order = np.argsort(-m.compatibility, kind="stable")[:settings.max_restarts]
+        scale = np.median(m.scales, axis=0)
+        scale = np.where(scale > 0.05, scale, 1.0)    # the network does not force positive scales
+        flat = m.heatmaps.reshape(len(m.points), -1)
+        peaks = np.stack(np.unravel_index(np.argmax(flat[order], 1), (DF_DIM,) * 3), 1) * DF_VOXEL + DF_GRID2WORLD[:3, 3]
+        starts = [(Rh, m.points[j] - Rh @ (scale * peak)) for j, peak in zip(order, peaks) for Rh in rotations]
+        for slot in range(k):
+            Rh, th = starts[min(slot, len(starts) - 1)]
+            R[i, slot], t[i, slot], logs[i, slot] = Rh, th, np.log(scale)
+        valid[i, :len(starts)] = True
+    return (torch.from_numpy(R).float(), torch.from_numpy(t).float(), torch.from_numpy(logs).float(), valid)
+
+
+def align_models(models: list[ModelCorrespondences], settings: AlignSettings = AlignSettings()) -> list[Candidate]:
+    """Candidate poses for every model with at least one pair, all restarts solved as one batch.
+
+    Deterministic: the restarts are fixed by the inputs (no random sampling)."""
+    used = [i for i, m in enumerate(models) if len(m.points)]
+    if not used:
+        return []
+    subset = [models[i] for i in used]
+    with torch.no_grad():
+        problem = _Problem(subset, settings)
+        R, t, logs, valid = _starts(subset, settings)
+        R, t, logs, r = problem.solve(R, t, logs)
+    energy = problem._per_restart(r ** 2).numpy()
+    hit = (1 - r.numpy()) >= 0.5                                             # (P, K)
+    pair_model = problem.pair_model.numpy()
+    out = []
+    for i, m in enumerate(subset):
+        hits = hit[pair_model == i]                                          # (N_m, K)
+        for k in np.flatnonzero(valid[i]):
+            h = hits[:, k]
+            pose = Pose(t[i, k].double().numpy(), matrix_to_quat(R[i, k].double().numpy()),
+                        np.exp(logs[i, k].double().numpy()))
+            out.append(Candidate(used[i], pose, float(energy[i, k]), int(h.sum()),
+                                 float(m.compatibility[h].mean()) if h.any() else 0.0))
+    return out

@@ -1,0 +1,145 @@
+"""One function from a scan and a set of CAD models to posed models: :func:`align_scene`.
+
+Stages (each its own module, timed here): scan SDF (voxelisation) -> Harris keypoints ->
+correspondences (the predictor: compatibility of every keypoint with every model, Otsu
+filter, heatmaps and scales of the kept pairs) -> 9-DoF alignment (LM on heatmap pyramids,
+all restarts at once) -> pruning (observed space, ranking, 0.3 m suppression).
+
+The predictor is an argument (``core`` never imports ``model``): anything with
+``predict(scan, keypoints, cad_dfs, min_compatibility=..., max_pairs=...)`` returning an
+object with ``compatibility`` (K, M), ``pairs`` (P, 2), ``heatmaps`` (P, 32, 32, 32) and
+``scales`` (P, 3). ``model.inference.Predictor`` is the network's.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from .alignment import AlignSettings, ModelCorrespondences, align_models
+from .cad_df import cached_distance_field
+from .geometry import SYM_NONE
+from .keypoints import HarrisSettings, harris_keypoints
+from .meshes import cad_box, load_cad_mesh
+from .pruning import PruneSettings, cad_surface_points, prune
+from .results import Alignment, AlignmentResult
+from .scan_sdf import ScanSDF, load_scan_sdf
+
+STAGES = ("voxelize", "keypoints", "correspondences", "alignment", "pruning")
+
+
+class CorrespondencePredictor(Protocol):
+    def predict(self, scan: ScanSDF, keypoints: np.ndarray, cad_dfs: np.ndarray, min_compatibility: float = 0.5,
+                max_pairs: int | None = None): ...
+
+
+class Cancelled(Exception):
+    """Raised by :func:`align_scene` when its ``cancel`` callback says stop."""
+
+
+@dataclass
+class CadModel:
+    """One CAD model to place: its identity, its 32^3 distance field and its box."""
+
+    catid: str
+    id_cad: str
+    df: np.ndarray                  # (32, 32, 32) voxel units
+    center: np.ndarray              # AABB centre of the raw vertices
+    bbox: np.ndarray                # AABB half extents
+    sym: str = SYM_NONE
+    path: str = ""
+    max_count: int | None = None    # at most this many placements (e.g. the scan's cad_appearances)
+
+    @property
+    def key(self) -> str:
+        return f"{self.catid}_{self.id_cad}"
+
+
+def load_cad_model(path: str | Path, catid: str, id_cad: str, sym: str = SYM_NONE, max_count: int | None = None,
+                   cache_dir: str | Path | None = None) -> CadModel:
+    """A CAD model from its mesh file; its distance field is computed once and cached by content."""
+    mesh = load_cad_mesh(path)
+    center, bbox = cad_box(mesh.vertices)
+    if not np.all(bbox > 0):
+        raise ValueError(f"{path}: the model is flat or a point (box half extents {bbox.round(4).tolist()})")
+    return CadModel(catid, id_cad, cached_distance_field(path, cache_dir), center, bbox, sym, str(path), max_count)
+
+
+@dataclass
+class PipelineSettings:
+    keypoints: HarrisSettings = field(default_factory=HarrisSettings)
+    align: AlignSettings = field(default_factory=AlignSettings)
+    prune: PruneSettings = field(default_factory=PruneSettings)
+    min_compatibility: float = 0.5   # pairs below it are never kept, whatever Otsu says
+    max_pairs: int | None = 4000     # decoded pairs at most (the best by compatibility)
+    scan_units: str = "m"            # unit of a scan mesh's numbers: m, cm or mm
+
+
+def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: CorrespondencePredictor,
+                settings: PipelineSettings = PipelineSettings(), id_scan: str = "",
+                progress: Callable[[str, float], None] | None = None,
+                cancel: Callable[[], bool] | None = None) -> AlignmentResult:
+    """Posed CAD models for a scan (an SDF, a release ``.vox`` or a mesh file), best first.
+
+    ``progress(stage, fraction_done)`` is called as stages finish; when ``cancel()`` returns
+    True the run stops at the next stage boundary with :class:`Cancelled`. The same inputs
+    give the same result (every stage is deterministic)."""
+    if not cads:
+        raise ValueError("no CAD models to align: give at least one")
+    seconds: dict[str, float] = {}
+    clock = [time.perf_counter()]
+
+    def done(stage: str) -> None:
+        now = time.perf_counter()
+        seconds[stage] = now - clock[0]
+        clock[0] = now
+        if progress:
+            progress(stage, (STAGES.index(stage) + 1) / len(STAGES))
+        if cancel and cancel():
+            raise Cancelled(f"cancelled after {stage}")
+
+    scan_path = "" if isinstance(scan, ScanSDF) else str(scan)
+    if not isinstance(scan, ScanSDF):
+        scan = load_scan_sdf(scan, units=settings.scan_units)
+    observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
+    if observed == 0:
+        raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
+    done("voxelize")
+
+    keypoints = harris_keypoints(scan, settings.keypoints).positions
+    done("keypoints")
+
+    dfs = np.stack([c.df for c in cads]).astype(np.float32)
+    pred = predictor.predict(scan, keypoints, dfs, min_compatibility=settings.min_compatibility,
+                             max_pairs=settings.max_pairs)
+    pairs = np.asarray(pred.pairs).reshape(-1, 2)
+    per_model = []
+    for m in range(len(cads)):
+        sel = np.flatnonzero(pairs[:, 1] == m)
+        kp = pairs[sel, 0]
+        per_model.append(ModelCorrespondences(keypoints[kp], np.asarray(pred.heatmaps)[sel], np.asarray(pred.scales)[sel],
+                                              np.asarray(pred.compatibility)[kp, m]))
+    done("correspondences")
+
+    candidates = align_models(per_model, settings.align)
+    done("alignment")
+
+    surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
+    kept, fits = prune(scan, [c.pose.matrix() for c in candidates], [c.model for c in candidates], surfaces,
+                       [c.center for c in cads], settings.prune, caps=[c.max_count for c in cads])
+    alignments = []
+    for i in kept:
+        c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]
+        scores = {"confidence": fit.confidence, "observed_share": fit.observed_share, "misfit": fit.misfit,
+                  "compatibility": c.compatibility, "energy": c.energy, "support": float(c.support)}
+        alignments.append(Alignment(cad.catid, cad.id_cad, c.pose, cad.center, cad.bbox, cad.sym, scores, cad.path))
+    done("pruning")
+
+    info = {"seconds": seconds, "keypoints": int(len(keypoints)), "pairs_kept": int(len(pairs)),
+            "pairs_tested": int(len(keypoints) * len(cads)), "compatibility_threshold": float(pred.threshold),
+            "candidates": len(candidates), "cad_models": len(cads), "scan_voxels": list(scan.shape)}
+    return AlignmentResult(id_scan, alignments, scan_path, info)

@@ -1,0 +1,196 @@
+"""Alignment (LM on heatmaps), pruning, CAD sets and the end-to-end pipeline."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import DEMO
+from scan2cad.bench.oracle import OraclePredictor
+from scan2cad.core.alignment import UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models
+from scan2cad.core.cad_df import cad_to_df_grid
+from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
+from scan2cad.core.datasets import Dataset
+from scan2cad.core.evaluate import evaluate
+from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
+from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
+from scan2cad.core.pruning import PruneSettings, cad_surface_points, fit_in_scan, prune
+from scan2cad.core.results import read_predictions_csv, write_predictions_csv
+from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
+
+
+_GRID = np.indices((32,) * 3).astype(np.float32)
+SCAN_ID = "scene0000_00"
+
+
+def gaussian_heatmap(point_cad, sigma=2.0):
+    v = cad_to_df_grid(np.asarray(point_cad)[None])[0]
+    return np.exp(-sum((_GRID[a] - v[a]) ** 2 for a in range(3)) / (2 * sigma ** 2)).astype(np.float32)
+
+
+def posed_pairs(cad_points, pose: Pose, rng, noise=0.01):
+    scan = pose.apply(cad_points) + rng.normal(0, noise, cad_points.shape)
+    return scan, np.stack([gaussian_heatmap(p) for p in cad_points])
+
+
+def upright_pose(yaw_deg, t, s):
+    return Pose(t, matrix_to_quat(_yaw(np.array([np.radians(yaw_deg)]))[0] @ UPRIGHT), s)
+
+
+def test_lm_recovers_a_9dof_pose_from_heatmaps():
+    rng = np.random.default_rng(0)
+    cad = rng.uniform(-0.4, 0.4, (12, 3)) * [1, 0.8, 0.6]
+    truth = upright_pose(37, [2.0, 1.0, 0.4], [0.8, 1.1, 0.9])
+    scan, heat = posed_pairs(cad, truth, rng)
+    # The predicted scale is 10 % off: the prior pulls towards it, the heatmaps win.
+    m = ModelCorrespondences(scan, heat, np.tile(np.array([0.88, 1.21, 0.99]), (12, 1)), rng.uniform(0.5, 1, 12))
+    candidates = align_models([m])
+    assert len(candidates) == 12 * AlignSettings().headings
+    best = min(candidates, key=lambda c: c.energy)
+    assert np.linalg.norm(best.pose.t - truth.t) < 0.02
+    assert quat_angle_deg(best.pose.q, truth.q) < 2.0
+    assert np.all(np.abs(best.pose.s / truth.s - 1) < 0.05)
+    assert best.support == 12 and best.compatibility == pytest.approx(m.compatibility.mean(), rel=1e-5)
+    # Upright: every candidate keeps the CAD's +Y on the scan's +Z.
+    for c in candidates:
+        assert np.allclose(c.pose.R @ [0, 1, 0], [0, 0, 1], atol=1e-5)
+
+
+def test_one_model_in_two_places_and_models_solved_together():
+    rng = np.random.default_rng(1)
+    cad = rng.uniform(-0.4, 0.4, (10, 3)) * [1, 0.8, 0.6]
+    a, b = upright_pose(0, [0, 0, 0.4], [1, 1, 1]), upright_pose(120, [3, 1, 0.4], [1.2, 1.2, 1.2])
+    sa, ha = posed_pairs(cad, a, rng)
+    sb, hb = posed_pairs(cad, b, rng)
+    other = upright_pose(-60, [-2, 2, 0.5], [0.7, 0.9, 0.7])
+    so, ho = posed_pairs(cad[:6], other, rng)
+    models = [ModelCorrespondences(np.vstack([sa, sb]), np.vstack([ha, hb]), np.ones((20, 3)), np.ones(20)),
+              ModelCorrespondences(np.zeros((0, 3)), np.zeros((0, 32, 32, 32), np.float32), np.zeros((0, 3)), np.zeros(0)),
+              ModelCorrespondences(so, ho, np.tile(other.s, (6, 1)), np.ones(6))]
+    candidates = align_models(models)
+    assert {c.model for c in candidates} == {0, 2}
+    for truth, model in ((a, 0), (b, 0), (other, 2)):
+        near = [c for c in candidates if c.model == model and np.linalg.norm(c.pose.t - truth.t) < 0.03]
+        assert near and min(quat_angle_deg(c.pose.q, truth.q) for c in near) < 2.0
+        assert max(c.support for c in near) >= (6 if model == 2 else 10)
+
+
+def _box_scan(tmp_lo=-1.0, size=80, voxel=0.03):
+    """A scan SDF of a floor at z = 0, everything above it seen and free, below it unseen."""
+    idx = np.indices((size, size, size)).astype(np.float64)
+    g2w = np.eye(4)
+    g2w[:3, :3] *= voxel
+    g2w[:3, 3] = tmp_lo
+    z = idx[2] * voxel + tmp_lo
+    sdf = np.clip(z, -0.15, 0.15).astype(np.float32)
+    known = z > -0.05
+    return ScanSDF(np.where(known, sdf, -0.15).astype(np.float32), known, g2w)
+
+
+def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
+    scan = _box_scan()
+    df = np.full((32, 32, 32), 5.0, np.float32)
+    df[:, 1, :] = 0.0      # a flat plate near the bottom of the CAD box (CAD y = -0.5 + 1/60)
+    surface = cad_surface_points(df)
+    assert len(surface) == 32 * 32 and np.allclose(surface[:, 1], -0.5 + 1 / 60)
+    on_floor = upright_pose(0, [0, 0, 0.5 - 1 / 60], [1, 1, 1]).matrix()  # the plate lies on the floor
+    floating = upright_pose(0, [0, 0, 0.62], [1, 1, 1]).matrix()    # 12 cm above it, in free space
+    buried = upright_pose(0, [0, 0, -0.5], [1, 1, 1]).matrix()      # under the floor, unseen
+    fits = [fit_in_scan(scan, surface, M) for M in (on_floor, floating, buried)]
+    assert fits[0].confidence > 0.9 and fits[0].observed_share > 0.99
+    assert fits[1].confidence < 0.3 and fits[2].observed_share == 0.0
+    # Ranked by confidence; the buried one is rejected; the floating one is within 0.3 m of the
+    # plate on the floor and is suppressed, unless the radius is smaller.
+    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)])
+    assert kept == [2]
+    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)],
+                    PruneSettings(suppression_radius=0.05))
+    assert kept == [2, 0]
+    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)],
+                    PruneSettings(suppression_radius=0.05), caps=[1])
+    assert kept == [2]
+
+
+@pytest.fixture(scope="module")
+def demo_scan():
+    data = Dataset(DEMO)
+    return load_scan_sdf(data.scan_mesh_path(SCAN_ID))
+
+
+def _scene_cads(data):
+    counts = data.appearances()[SCAN_ID]
+    syms = {m.key: m.sym for m in data.annotation(SCAN_ID).models}
+    library = data.library()
+    return [load_cad_model(library.get(*k.split("_", 1)).path, *k.split("_", 1), syms[k], n) for k, n in counts.items()]
+
+
+def test_pipeline_with_true_correspondences_places_the_demo_objects(demo_scan, tmp_path):
+    data = Dataset(DEMO)
+    cads = _scene_cads(data)
+    oracle = OraclePredictor(data.annotation(SCAN_ID), [c.key for c in cads])
+    stages = []
+    result = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID, progress=lambda s, f: stages.append((s, f)))
+    assert [s for s, _ in stages] == ["voxelize", "keypoints", "correspondences", "alignment", "pruning"]
+    assert stages[-1][1] == 1.0
+    counts = data.appearances()[SCAN_ID]
+    placed = [a.key for a in result.alignments]
+    assert all(placed.count(k) <= counts[k] for k in placed)  # never more than the scan holds
+    write_predictions_csv(tmp_path / f"{SCAN_ID}.csv", result.alignments)
+    score = evaluate({SCAN_ID: data.annotation(SCAN_ID)}, {SCAN_ID: read_predictions_csv(tmp_path / f"{SCAN_ID}.csv")},
+                     data.appearances())
+    assert score.instance_average >= 0.5, score.per_class_counts
+    for a in result.alignments:
+        assert {"confidence", "observed_share", "compatibility", "energy"} <= set(a.scores)
+        assert a.scores["observed_share"] >= 0.3
+    # Deterministic, and cancellable between stages.
+    again = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID)
+    assert [a.pose.as_dict() for a in again.alignments] == [a.pose.as_dict() for a in result.alignments]
+    with pytest.raises(Cancelled, match="keypoints"):
+        align_scene(demo_scan, cads, oracle, progress=lambda s, f: stages.append(s), cancel=lambda: stages[-1] == "keypoints")
+
+
+def test_pipeline_rejects_an_empty_scan_and_no_models(demo_scan):
+    empty = ScanSDF(np.full((10, 10, 10), -0.15, np.float32), np.zeros((10, 10, 10), bool), np.eye(4))
+    cads = _scene_cads(Dataset(DEMO))[:1]
+    with pytest.raises(ValueError, match="no observed surface"):
+        align_scene(empty, cads, None)
+    with pytest.raises(ValueError, match="no CAD models"):
+        align_scene(demo_scan, [], None)
+
+
+def test_cad_sets_from_a_library_files_and_pools(tmp_path):
+    root = DEMO / "shapenet"
+    every = cads_from_library(root)
+    assert len(every) == len(Dataset(DEMO).library())
+    assert any(c.sym != "__SYM_NONE" for c in every)  # symmetries from the library's library.json
+    pool = random_pool(root, 5, seed=3)
+    assert len({c.key for c in pool}) == 5 and [c.key for c in pool] == [c.key for c in random_pool(root, 5, seed=3)]
+    with pytest.raises(ValueError, match=f"only {len(every)}"):
+        random_pool(root, len(every) + 1)
+    path = every[0].path
+    assert name_of(path) == (every[0].catid, every[0].id_cad)
+    flat = tmp_path / "chairs" / "my_chair.obj"
+    flat.parent.mkdir()
+    flat.write_bytes(open(path, "rb").read())
+    (model,) = cads_from_files([flat], cache_dir=tmp_path / "cache")
+    assert (model.catid, model.id_cad) == ("chairs", "my_chair") and np.array_equal(model.df, every[0].df)
+    with pytest.raises(FileNotFoundError, match="nope.obj"):
+        cads_from_files([tmp_path / "nope.obj"])
+
+
+def test_align_cli_says_what_is_wrong(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=(400, 300, 250)).export(tmp_path / "cm.ply")
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "scan2cad", "align", *args], capture_output=True, text=True)
+
+    cm = run("--scan", str(tmp_path / "cm.ply"), "--cad-dir", str(DEMO / "shapenet"), "--out", str(tmp_path / "r.json"))
+    assert cm.returncode == 2 and "centimetres" in cm.stderr and "--units cm" in cm.stderr
+    big_pool = run("--scan", str(tmp_path / "cm.ply"), "--pool", "1000", "--library", str(DEMO / "shapenet"),
+                   "--out", str(tmp_path / "r.json"))
+    assert big_pool.returncode == 2 and "pool of 1000" in big_pool.stderr
+    missing = run("--scan", str(tmp_path / "cm.ply"), "--cads", str(tmp_path / "gone.obj"), "--out", str(tmp_path / "r.json"))
+    assert missing.returncode == 2 and "gone.obj" in missing.stderr
+    assert not (tmp_path / "r.json").exists()
