@@ -8,7 +8,13 @@ from pathlib import Path
 
 def _cmd_evaluate(args) -> int:
     from .core.datasets import Dataset
-    from .core.evaluate import compute_errors, evaluate, format_table, read_prediction_dir, threshold_sweep
+    from .core.evaluate import (
+        compute_errors,
+        evaluate,
+        format_table,
+        read_prediction_dir,
+        threshold_sweep,
+    )
     from .core.fileio import write_json
     from .core.plots import plot_threshold_sweeps
 
@@ -170,7 +176,7 @@ def _cmd_align(args) -> int:
         except ImportError:
             raise ValueError("--glb and --png need the bpy module (pip install bpy==5.0.1) or Blender") from None
         outputs = write_result_scene(result, args.scan, args.glb, args.png, with_scan=args.with_scan)
-        for kind, path in outputs.items():
+        for path in outputs.values():
             print(f"wrote {path}")
     return 0
 
@@ -183,9 +189,9 @@ def _cmd_bench(args) -> int:
         from .model.inference import Predictor
 
         predictor = Predictor(weights=args.weights, device=args.device)
-    report = run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
-                       seed=args.seed, command="scan2cad " + " ".join(sys.argv[1:]),
-                       label="oracle correspondences" if args.oracle else "scan2cad")
+    run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
+              seed=args.seed, command="scan2cad " + " ".join(sys.argv[1:]),
+              label="oracle correspondences" if args.oracle else "scan2cad")
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.json'}")
     return 0

@@ -24,10 +24,20 @@ from ..core.cad_sets import library_symmetries, random_pool
 from ..core.datasets import Dataset
 from ..core.evaluate import compute_errors, evaluate, format_table, threshold_sweep
 from ..core.fileio import write_json
-from ..core.pipeline import STAGES, CadModel, PipelineSettings, align_scene, load_cad_model
+from ..core.pipeline import (
+    STAGES,
+    CadModel,
+    PipelineSettings,
+    align_scene,
+    load_cad_model,
+)
 from ..core.plots import plot_threshold_sweeps
 from ..core.progress import Progress
-from ..core.results import read_predictions_csv, write_predictions_csv, write_result_json
+from ..core.results import (
+    read_predictions_csv,
+    write_predictions_csv,
+    write_result_json,
+)
 from ..core.scan_sdf import scan_vox_path
 
 
