@@ -16,9 +16,13 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev]'
 	touch $(STAMP)
 
+# Align the demo scan with every model of the demo's CAD library (36, of which 14 are in the
+# room), then score the result with the official rules against the demo's annotation.
 demo: $(STAMP)
-	$(BIN)/python batch.py --data demo --scan scene0000_00 \
+	$(BIN)/scan2cad align --scan demo/scans/scene0000_00/scene0000_00_vh_clean_2.ply --cad-dir demo/shapenet \
+		--out $(DEMO_OUT)/scene0000_00.json --csv $(DEMO_OUT)/predictions/scene0000_00.csv \
 		--glb $(DEMO_OUT)/scene0000_00.glb --png $(DEMO_OUT)/scene0000_00.png
+	$(BIN)/scan2cad evaluate --data demo --predictions $(DEMO_OUT)/predictions --json $(DEMO_OUT)/score.json
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

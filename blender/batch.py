@@ -1,5 +1,9 @@
-"""The headless batch job behind ``batch.py``: a scene from a Scan2CAD annotation (or an
-alignment result JSON), written out as .glb, a preview .png and optionally a .blend.
+"""The headless batch jobs behind ``batch.py``:
+- conversion: every scan of a folder aligned with a CAD set (``--scans DIR --cad-dir DIR
+  --out DIR``), each scan ``X`` to ``OUT/X.glb``, ``OUT/X.png``, ``OUT/X.json`` and a line of
+  ``OUT/summary.csv``; a scan that fails is reported and the others still done;
+- a scene from a Scan2CAD annotation (or an alignment result JSON), written out as .glb, a
+  preview .png and optionally a .blend (``--data DIR --scan ID``).
 
 Runs inside Blender (``blender -b --python-exit-code 1 --python batch.py -- ARGS``) or with
 the bpy module (``python batch.py ARGS``); timers do not fire in either, so everything is
@@ -16,10 +20,15 @@ from pathlib import Path
 def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=prog,
-        description="Build a Blender scene of a scan and its posed CAD models and export it. The poses come "
-                    "from the dataset's annotation of the scan, or from an alignment result JSON (--result).")
-    p.add_argument("--data", required=True, help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
-    p.add_argument("--scan", required=True, help="scan id, e.g. scene0470_00")
+        description="Align the CAD models of --cad-dir to every scan of --scans and write each as .glb, .png and "
+                    "result JSON with a summary.csv (conversion); or build the scene of one annotated scan (--data, "
+                    "--scan), or of an alignment result JSON (--result), and export it.")
+    p.add_argument("--scans", help="conversion: a folder of scan meshes (.ply/.obj/.glb, searched recursively)")
+    p.add_argument("--cad-dir", help="conversion: the CAD models (ShapeNet layout, or files grouped by subfolder)")
+    p.add_argument("--out", help="conversion: output folder")
+    p.add_argument("--weights", help="conversion: network weights (default: the shipped ones)")
+    p.add_argument("--data", help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
+    p.add_argument("--scan", help="scan id, e.g. scene0470_00")
     p.add_argument("--result", help="alignment result JSON to place instead of the annotation")
     p.add_argument("--scans", help="ScanNet-layout scans folder (default DATA/scans)")
     p.add_argument("--shapenet", help="ShapeNet-layout CAD library (default DATA/shapenet)")
@@ -90,10 +99,68 @@ def write_result_scene(result, scan_mesh: str | Path | None, glb: str | Path | N
     return outputs
 
 
+SUMMARY_COLUMNS = ["scan", "objects", "seconds", "status", "warnings"]
+
+
+def scan_files(folder: str | Path) -> list[Path]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such scans folder")
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in (".ply", ".obj", ".glb", ".gltf"))
+
+
+def convert_folder(args) -> int:
+    """Every scan of ``args.scans`` to its files; 0 when all succeeded, 1 when any failed."""
+    import csv
+
+    from ..core.fileio import atomic_output
+    from ..core.meshes import load_scan_mesh
+    from ..core.results import write_result_json
+    from ..model.inference import Predictor
+    from .align import AlignInputs, AlignJob, cads_from_folder
+
+    scans = scan_files(args.scans)
+    if not scans:
+        raise FileNotFoundError(f"{args.scans}: no scan meshes (.ply, .obj, .glb) in it")
+    cads = cads_from_folder(args.cad_dir)
+    predictor = Predictor(weights=args.weights)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    rows, failed = [], 0
+    for i, path in enumerate(scans, 1):
+        name = path.stem.replace("_vh_clean_2", "")
+        started = time.perf_counter()
+        try:
+            job = AlignJob(AlignInputs(name, load_scan_mesh(path), cads), predictor)
+            result = job.run()
+            write_result_json(out / f"{name}.json", result)
+            write_result_scene(result, path, out / f"{name}.glb", out / f"{name}.png", args.with_scan, (width, height))
+            warnings = "" if result.alignments else "no model placed"
+            rows.append([name, len(result.alignments), f"{time.perf_counter() - started:.1f}", "ok", warnings])
+        except Exception as e:  # one bad scan must not stop the others; it is reported and counted
+            failed += 1
+            rows.append([name, 0, f"{time.perf_counter() - started:.1f}", "failed", f"{type(e).__name__}: {e}"])
+        print(f"[{i}/{len(scans)}] {name}: {rows[-1][3]}, {rows[-1][1]} models, {rows[-1][2]} s"
+              + (f" ({rows[-1][4]})" if rows[-1][4] else ""), flush=True)
+    with atomic_output(out / "summary.csv") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(SUMMARY_COLUMNS)
+        writer.writerows(rows)
+    print(f"{len(scans) - failed} of {len(scans)} scans converted; summary: {out / 'summary.csv'}")
+    return 1 if failed else 0
+
+
 def main(argv: list[str] | None = None, prog: str = "batch.py") -> int:
     from ..core.errors import FormatError
 
-    args = build_parser(prog).parse_args(_script_args(argv))
+    parser = build_parser(prog)
+    args = parser.parse_args(_script_args(argv))
+    conversion = args.scans is not None
+    if conversion and not (args.cad_dir and args.out):
+        parser.error("converting a folder of scans needs --scans, --cad-dir and --out")
+    if not conversion and not (args.data and args.scan):
+        parser.error("give --scans, --cad-dir and --out (conversion), or --data and --scan (an annotated scene)")
     try:
         import bpy  # noqa: F401
     except ImportError:
@@ -101,6 +168,8 @@ def main(argv: list[str] | None = None, prog: str = "batch.py") -> int:
               "or install the bpy module (pip install bpy==5.0.1)", file=sys.stderr)
         return 2
     try:
+        if conversion:
+            return convert_folder(args)
         summary = run(args)
     except (FormatError, FileNotFoundError, KeyError, ValueError) as e:
         message = e.args[0] if isinstance(e, KeyError) and e.args else e

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from ..operators import scene_ops
+from ..operators import align_ops, scene_ops
 from ..panels import main_panel
 
 CLASSES = (
@@ -11,6 +11,8 @@ CLASSES = (
     scene_ops.SCAN2CAD_OT_import_scan,
     scene_ops.SCAN2CAD_OT_import_annotation,
     scene_ops.SCAN2CAD_OT_export_scene,
+    align_ops.SCAN2CAD_OT_align,
+    align_ops.SCAN2CAD_OT_cancel_align,
     main_panel.SCAN2CAD_PT_main,
 )
 

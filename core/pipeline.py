@@ -130,7 +130,8 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
 
     surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
     kept, fits = prune(scan, [c.pose.matrix() for c in candidates], [c.model for c in candidates], surfaces,
-                       [c.center for c in cads], settings.prune, caps=[c.max_count for c in cads])
+                       [c.center for c in cads], settings.prune, caps=[c.max_count for c in cads],
+                       supports=[c.support for c in candidates])
     alignments = []
     for i in kept:
         c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]

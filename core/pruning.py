@@ -9,8 +9,11 @@ the scan's SDF grid:
   paper's c, in m^2). A CAD surface that lies on the observed scan surface scores 0; one
   floating in observed free space scores up to the truncation squared. The confidence is
   1 - sqrt(misfit) / truncation, in [0, 1].
-Candidates of all models are then ranked by confidence, and a candidate whose box centre is
-within ``suppression_radius`` (0.3 m) of a higher-ranked one is dropped.
+Candidates of all models are then ranked, and a candidate whose box centre is within
+``suppression_radius`` (0.3 m) of a higher-ranked one is dropped. The paper ranks by
+confidence alone; here the rank is confidence times the candidate's support (how many of
+its model's correspondences it explains), which ranks right more often when several
+candidates fit the scan's geometry equally well (docs/BENCHMARKS.md has the comparison).
 """
 from __future__ import annotations
 
@@ -28,6 +31,8 @@ class PruneSettings:
     min_observed: float = 0.3          # share of the CAD surface that must land in seen space
     suppression_radius: float = 0.3    # metres between box centres of kept alignments
     surface_level: float = 1.0         # CAD DF voxels (voxel units) counted as its surface
+    min_confidence: float = 0.0        # candidates below it are dropped
+    min_support: int = 0               # candidates explaining fewer correspondences are dropped
     max_objects: int | None = None     # keep at most this many (best first)
 
 
@@ -73,15 +78,20 @@ def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list
 
 def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: list[np.ndarray],
           box_centres: list[np.ndarray], settings: PruneSettings = PruneSettings(),
-          caps: list[int | None] | None = None) -> tuple[list[int], list[Fit]]:
+          caps: list[int | None] | None = None, supports: list[int] | None = None) -> tuple[list[int], list[Fit]]:
     """Which candidates survive, best first, and every candidate's :class:`Fit`.
 
     Candidate i is the 4x4 CAD -> scan matrix ``poses[i]`` of model ``models[i]``; per model m,
     ``surfaces[m]`` are its surface points and ``box_centres[m]`` its box centre (raw CAD
-    frame), and ``caps[m]`` how many of its candidates may be kept at most (None: no limit)."""
+    frame), and ``caps[m]`` how many of its candidates may be kept at most (None: no limit).
+    ``supports[i]``: how many correspondences candidate i explains (None: rank by confidence
+    alone, as the paper does)."""
     fits = [fit_in_scan(scan, surfaces[m], M) for M, m in zip(poses, models)]
-    seen_enough = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed]
-    order = np.array(sorted(seen_enough, key=lambda i: -fits[i].confidence), dtype=int)
+    support = np.ones(len(poses)) if supports is None else np.asarray(supports, dtype=np.float64)
+    rank = np.array([f.confidence for f in fits]) * support
+    ok = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
+          and f.confidence >= settings.min_confidence and support[i] >= settings.min_support]
+    order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     centres = np.array([transform_points(M, np.asarray(box_centres[m], dtype=np.float64)[None])[0]
                         for M, m in zip(poses, models)]).reshape(-1, 3)
     kept = suppress(centres, order, settings.suppression_radius, list(models),

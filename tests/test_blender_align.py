@@ -1,0 +1,144 @@
+"""Align CADs in Blender (bpy module): the operator, its result collection, errors and cancel."""
+import numpy as np
+import pytest
+
+import bpy
+
+from conftest import DEMO
+import scan2cad
+from scan2cad.bench.oracle import OraclePredictor
+from scan2cad.blender import align, scene
+from scan2cad.core.datasets import Dataset
+from scan2cad.core.alignment import UPRIGHT
+from scan2cad.core.geometry import Pose, matrix_to_quat
+from scan2cad.core.pipeline import Cancelled, align_scene
+from scan2cad.core.results import Alignment, AlignmentResult
+from scan2cad.core.scan_sdf import scan_sdf_from_mesh
+from scan2cad.model.inference import Predictor
+
+SCAN_ID = "scene0000_00"
+pytestmark = pytest.mark.bpy
+
+
+@pytest.fixture(scope="module", autouse=True)
+def addon():
+    scan2cad.register()
+    yield
+    scan2cad.unregister()
+
+
+@pytest.fixture(autouse=True)
+def demo_scene():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scan = scene.import_scan(Dataset(DEMO).scan_mesh_path(SCAN_ID))
+    props = bpy.context.scene.scan2cad
+    props.scan_object = scan
+    props.cad_source = "FOLDER"
+    props.cad_folder = str(DEMO / "shapenet")
+    yield scan
+
+
+def names():
+    return {k: sorted(i.name for i in getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
+
+
+def test_align_cads_places_what_the_pipeline_finds(demo_scene):
+    assert bpy.ops.scan2cad.align() == {"FINISHED"}
+    coll = bpy.data.collections[align.RESULT_COLLECTION]
+    placed = sorted(coll.objects, key=lambda o: o["scan2cad_index"])
+    # The same pipeline called directly, on the same inputs, gives the same poses.
+    inputs = align.gather_inputs(bpy.context)
+    expected = align_scene(scan_sdf_from_mesh(inputs.scan), inputs.cads, Predictor(), inputs.settings)
+    assert len(placed) == len(expected.alignments) > 0
+    for obj, a in zip(placed, expected.alignments):
+        assert obj["scan2cad_key"] == a.key
+        assert np.allclose(np.array(obj.matrix_world), a.pose.matrix(), atol=1e-4)
+        assert 0 <= obj["scan2cad_confidence"] <= 1 and "scan2cad_observed_share" in obj
+    # Models of one CAD file share one mesh.
+    by_key = {}
+    for obj in placed:
+        by_key.setdefault(obj["scan2cad_key"], set()).add(obj.data.name)
+    assert all(len(meshes) == 1 for meshes in by_key.values())
+    # Running again replaces the result rather than adding to it.
+    assert bpy.ops.scan2cad.align() == {"FINISHED"}
+    assert len(bpy.data.collections[align.RESULT_COLLECTION].objects) == len(placed)
+    assert sum(c.name.startswith(align.RESULT_COLLECTION) for c in bpy.data.collections) == 1
+
+
+def test_errors_and_cancel_leave_the_scene_unchanged(demo_scene, tmp_path):
+    props = bpy.context.scene.scan2cad
+    before = names()
+    props.cad_folder = str(tmp_path / "nothing here")
+    with pytest.raises(RuntimeError, match="no such folder"):
+        bpy.ops.scan2cad.align()
+    props.cad_folder = str(DEMO / "shapenet")
+    props.scan_object = None
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="choose the scan"):
+        bpy.ops.scan2cad.align()
+    assert names() == before
+    # A cancelled job stops between stages and never reaches the scene.
+    props.scan_object = demo_scene
+    inputs = align.gather_inputs(bpy.context)
+    job = align.AlignJob(inputs, predictor=OraclePredictor(Dataset(DEMO).annotation(SCAN_ID), [c.key for c in inputs.cads]))
+    job.cancel()
+    with pytest.raises(Cancelled):
+        job.run()
+    assert names() == before
+
+
+def test_collection_objects_as_cad_models(demo_scene):
+    """CAD models that are Blender objects: placed as linked duplicates of those objects."""
+    data = Dataset(DEMO)
+    chair = next(m for m in data.annotation(SCAN_ID).models if m.catid == "03001627")
+    mesh = scene.mesh_from_arrays("chair", scene.load_cad_mesh(data.library().get(chair.catid, chair.id_cad).path))
+    source = bpy.data.objects.new("My Chair", mesh)
+    source["scan2cad_category"] = chair.catid
+    coll = bpy.data.collections.new("Furniture")
+    bpy.context.scene.collection.children.link(coll)
+    coll.objects.link(source)
+    props = bpy.context.scene.scan2cad
+    props.cad_source = "COLLECTION"
+    props.cad_collection = coll
+    assert align.count_models(props) == 1
+    inputs = align.gather_inputs(bpy.context)
+    (model,) = inputs.cads
+    assert model.catid == chair.catid and np.all(model.bbox <= 0.5)  # normalised into the unit box
+    # Normalised: +Z up turned to +Y up, centred, unit diagonal.
+    N = inputs.object_cads[model.key].normaliser
+    local = np.array([v.co for v in mesh.vertices])
+    cad = local @ N[:3, :3].T + N[:3, 3]
+    assert np.allclose((cad.max(0) + cad.min(0)) / 2, 0, atol=1e-6)
+    assert np.linalg.norm(cad.max(0) - cad.min(0)) == pytest.approx(1.0)
+    assert np.corrcoef(cad[:, 1], local[:, 2])[0, 1] > 1 - 1e-9  # Blender's up is the CAD frame's up
+    # A result for that model is placed as a duplicate linked to the object's own mesh, at pose @ N.
+    pose = Pose([1.0, 2.0, 0.3], matrix_to_quat(UPRIGHT), [1.2, 1.2, 1.2])
+    result = AlignmentResult(SCAN_ID, [Alignment(model.catid, model.id_cad, pose, model.center, model.bbox,
+                                                 scores={"confidence": 0.8})])
+    (obj,) = align.apply_result(bpy.context, inputs, result)
+    assert obj.data == mesh and obj["scan2cad_confidence"] == pytest.approx(0.8)
+    assert np.allclose(np.array(obj.matrix_world), pose.matrix() @ N, atol=1e-5)
+
+
+def test_batch_converts_a_folder_and_reports_a_bad_scan(tmp_path):
+    import csv
+    import shutil
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(Dataset(DEMO).scan_mesh_path(SCAN_ID), scans / "office.ply")
+    (scans / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, str(REPO / "batch.py"), "--scans", str(scans), "--cad-dir",
+                           str(DEMO / "shapenet"), "--out", str(out), "--size", "320x240"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 1, proc.stderr  # one scan failed
+    rows = {r["scan"]: r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert rows["broken"]["status"] == "failed" and "broken.ply" in rows["broken"]["warnings"]
+    assert rows["office"]["status"] == "ok" and int(rows["office"]["objects"]) > 0
+    assert (out / "office.glb").stat().st_size > 1000 and (out / "office.png").stat().st_size > 1000
+    assert "[2/2]" in proc.stdout
