@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from ..operators import align_ops, scene_ops
+from ..operators import align_ops, pairs_ops, scene_ops
 from ..panels import main_panel
 
 CLASSES = (
@@ -13,6 +13,7 @@ CLASSES = (
     scene_ops.SCAN2CAD_OT_export_scene,
     align_ops.SCAN2CAD_OT_align,
     align_ops.SCAN2CAD_OT_cancel_align,
+    pairs_ops.SCAN2CAD_OT_align_pairs,
     main_panel.SCAN2CAD_PT_main,
 )
 

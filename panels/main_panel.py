@@ -121,6 +121,11 @@ class SCAN2CAD_PT_main(bpy.types.Panel):
             box.operator("scan2cad.align", icon="PLAY")
 
         box = layout.box()
+        box.label(text="Keypoint Pairs", icon="EMPTY_AXIS")
+        box.label(text='Empties "CAD 1", "Scan 1", ...')
+        box.operator("scan2cad.align_pairs", icon="CON_TRACKTO")
+
+        box = layout.box()
         box.label(text="Annotation", icon="OUTLINER_COLLECTION")
         box.prop(settings, "dataset_dir")
         box.prop(settings, "scan_id")

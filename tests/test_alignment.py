@@ -194,3 +194,22 @@ def test_align_cli_says_what_is_wrong(tmp_path):
     missing = run("--scan", str(tmp_path / "cm.ply"), "--cads", str(tmp_path / "gone.obj"), "--out", str(tmp_path / "r.json"))
     assert missing.returncode == 2 and "gone.obj" in missing.stderr
     assert not (tmp_path / "r.json").exists()
+
+
+def test_pose_from_keypoint_pairs_by_cma_es():
+    from scan2cad.core.keypoint_alignment import align_from_pairs
+
+    rng = np.random.default_rng(4)
+    cad = rng.uniform(-0.5, 0.5, (8, 3))
+    truth = Pose([1.5, -2.0, 0.7], matrix_to_quat(_yaw(np.array([2.1]))[0] @ UPRIGHT), [0.9, 1.3, 1.1])
+    scan = truth.apply(cad) + rng.normal(0, 0.003, cad.shape)
+    fit = align_from_pairs(cad, scan)
+    assert np.linalg.norm(fit.pose.t - truth.t) < 0.01 and quat_angle_deg(fit.pose.q, truth.q) < 1.0
+    assert np.all(np.abs(fit.pose.s / truth.s - 1) < 0.02) and fit.rms < 0.006
+    assert align_from_pairs(cad, scan).pose.as_dict() == fit.pose.as_dict()  # seeded
+    with pytest.raises(ValueError, match="at least 6"):
+        align_from_pairs(cad[:5], scan[:5])
+    flat = cad.copy()
+    flat[:, 2] = 0
+    with pytest.raises(ValueError, match="plane"):
+        align_from_pairs(flat, scan)

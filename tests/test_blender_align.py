@@ -142,3 +142,26 @@ def test_batch_converts_a_folder_and_reports_a_bad_scan(tmp_path):
     assert rows["office"]["status"] == "ok" and int(rows["office"]["objects"]) > 0
     assert (out / "office.glb").stat().st_size > 1000 and (out / "office.png").stat().st_size > 1000
     assert "[2/2]" in proc.stdout
+
+
+def test_align_from_keypoint_pairs_poses_the_active_object(demo_scene):
+    from scan2cad.core.alignment import _yaw
+
+    rng = np.random.default_rng(2)
+    mesh = scene.mesh_from_arrays("box", scene.MeshData(rng.uniform(-0.5, 0.5, (30, 3)), np.array([[0, 1, 2]] * 10)))
+    obj = bpy.data.objects.new("Box", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    truth = Pose([2.0, 1.0, 0.5], matrix_to_quat(_yaw(np.array([0.7]))[0] @ UPRIGHT), [1.1, 0.9, 1.2])
+    for n, local in enumerate(rng.uniform(-0.5, 0.5, (7, 3)), 1):
+        for name, where in ((f"CAD {n}", local), (f"Scan {n}", truth.apply(local[None])[0])):
+            empty = bpy.data.objects.new(name, None)
+            empty.location = where
+            bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.scan2cad.align_pairs() == {"FINISHED"}
+    assert np.allclose(np.array(obj.matrix_world), truth.matrix(), atol=2e-3)
+    assert obj["scan2cad_pair_rms"] < 1e-3
+    bpy.data.objects.remove(bpy.data.objects["Scan 7"])
+    bpy.data.objects.remove(bpy.data.objects["Scan 6"])
+    with pytest.raises(RuntimeError, match="at least 6"):
+        bpy.ops.scan2cad.align_pairs()
