@@ -157,8 +157,7 @@ def _cmd_align(args) -> int:
     from .core.results import write_predictions_csv, write_result_json
     from .model.inference import Predictor
 
-    settings = PipelineSettings(scan_units=args.units)
-    settings.prune.max_objects = args.max_objects
+    settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
     cads = _cad_set(args)
     predictor = Predictor(weights=args.weights, device=args.device)
     id_scan = args.id or Path(args.scan).stem.replace("_vh_clean_2", "")
@@ -189,12 +188,30 @@ def _cmd_bench(args) -> int:
         from .model.inference import Predictor
 
         predictor = Predictor(weights=args.weights, device=args.device)
+    from .core.pipeline import PipelineSettings
+
     run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
-              seed=args.seed, command="scan2cad " + " ".join(sys.argv[1:]),
+              seed=args.seed, settings=_with_acceptance(PipelineSettings(), args),
+              command="scan2cad " + " ".join(sys.argv[1:]),
               label="oracle correspondences" if args.oracle else "scan2cad")
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.json'}")
     return 0
+
+
+def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--min-support", type=int, help="place only models that explain at least this many keypoint "
+                                                   "correspondences (default: the pipeline's)")
+    p.add_argument("--min-confidence", type=float, help="place only models of at least this confidence, 0..1 "
+                                                        "(default: the pipeline's)")
+    p.add_argument("--max-objects", type=int, help="place at most this many models, the best first")
+
+
+def _with_acceptance(settings, args):
+    for name in ("min_support", "min_confidence", "max_objects"):
+        if getattr(args, name) is not None:
+            setattr(settings.prune, name, getattr(args, name))
+    return settings
 
 
 def _split_ids(data, split: str | None) -> list[str]:
@@ -207,12 +224,35 @@ def _split_ids(data, split: str | None) -> list[str]:
 
 
 def _cmd_extension(args) -> int:
-    from .blender.extension import build_extension
+    from .blender.extension import build_extension, pinned_requirements
 
-    wheels = sorted(Path(args.wheels).glob("*.whl")) if args.wheels else []
-    path = build_extension(Path(__file__).resolve().parent, Path(args.out), wheels)
-    print(f"wrote {path}")
+    root = Path(__file__).resolve().parent
+    if not args.platform:
+        wheels = sorted(Path(args.wheels).glob("*.whl")) if args.wheels else []
+        print(f"wrote {build_extension(root, Path(args.out), wheels)}")
+        return 0
+    try:
+        requirements = pinned_requirements()
+        for platform in args.platform:
+            _build_platform_extension(args, root, platform, requirements)
+    except RuntimeError as e:  # pip could not fetch a wheel, or a dependency is missing here
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _build_platform_extension(args, root: Path, platform: str, requirements: list[str]) -> None:
+    from .blender.extension import build_extension, download_wheels
+
+    if args.wheels:
+        wheels = sorted(Path(args.wheels, platform).glob("*.whl"))
+        if not wheels:
+            raise FileNotFoundError(f"{Path(args.wheels, platform)}: no wheels for {platform}")
+    else:
+        print(f"{platform}: fetching the wheels of {' '.join(requirements)} ...", flush=True)
+        wheels = download_wheels(platform, Path(args.wheel_cache, platform), requirements)
+    path = build_extension(root, Path(args.out), wheels, platform)
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MB, {len(wheels)} wheels)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -332,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", help="also render a preview picture (needs the bpy module)")
     p.add_argument("--units", default="m", choices=["m", "cm", "mm"], help="unit of the scan mesh's numbers (default m)")
     p.add_argument("--id", help="scan id written in the result (default: from the file name)")
-    p.add_argument("--max-objects", type=int, help="place at most this many models")
+    _acceptance_arguments(p)
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu; cuda where torch sees a GPU)")
     p.set_defaults(func=_cmd_align)
@@ -346,12 +386,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--split", help="train, val or test (default: every annotated scene)")
     p.add_argument("--scenes", type=int, help="only the first K scenes")
-    p.add_argument("--pool", type=int, help="a random pool of N library models per scene instead of its own CAD set")
+    p.add_argument("--pool", type=int,
+                   help="a pool of N models per scene: its own models and random others from the library")
     p.add_argument("--seed", type=int, default=0, help="seed of the random pools (default 0)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--oracle", action="store_true",
                    help="use ground-truth correspondences instead of the network (measures alignment and pruning alone)")
+    _acceptance_arguments(p)
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("bench-stages", help="benchmark voxelisation, CAD distance fields and keypoints",
@@ -366,7 +408,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write dist/scan2cad-<version>.zip, installable with Blender's "
                                    "'Install from Disk' or 'blender --command extension install-file'.")
     p.add_argument("--out", default="dist", help="output folder (default dist/)")
-    p.add_argument("--wheels", help="folder of pure-Python wheels to bundle (Blender installs them offline)")
+    p.add_argument("--platform", action="append", choices=("linux-x64", "windows-x64", "macos-arm64"),
+                   help="build a zip for this platform with the wheels of every dependency Blender lacks "
+                        "(torch, scipy, trimesh, embreex, cma, at the versions installed here); repeatable. "
+                        "Without it: the add-on alone, for a Blender whose Python has them already")
+    p.add_argument("--wheels", help="take the wheels from this folder (one subfolder per platform with --platform) "
+                                    "instead of fetching them with pip")
+    p.add_argument("--wheel-cache", default="build/wheels", help="where fetched wheels go (default build/wheels)")
     p.set_defaults(func=_cmd_extension)
     return parser
 

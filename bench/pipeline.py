@@ -1,7 +1,8 @@
 """``scan2cad bench``: the whole pipeline on every scene of a dataset, scored by the official rules.
 
 Per scene: the CAD set (the scene's own models from cad_appearances, each allowed as many
-placements as it appears, or a seeded random pool of N models of the dataset's library),
+placements as it appears; or a pool of N models: the scene's own and seeded random others
+from the dataset's library),
 the pipeline, the official CSV under ``OUT/predictions/`` and the result JSON under
 ``OUT/results/``. Then ``scan2cad evaluate``'s scoring over all scenes, and a report:
 ``report.json`` (the figures, per-stage times, peak memory, the command and the machine),
@@ -16,13 +17,14 @@ import platform
 import resource
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from ..core.cad_sets import library_symmetries, random_pool
+from ..core.cad_sets import library_symmetries
 from ..core.datasets import Dataset
-from ..core.evaluate import compute_errors, evaluate, format_table, threshold_sweep
+from ..core.evaluate import ScanErrors, compute_errors, evaluate, format_table, match_scan, threshold_sweep
 from ..core.fileio import write_json
 from ..core.pipeline import (
     STAGES,
@@ -35,6 +37,7 @@ from ..core.plots import plot_threshold_sweeps
 from ..core.progress import Progress
 from ..core.results import (
     read_predictions_csv,
+    read_result_json,
     write_predictions_csv,
     write_result_json,
 )
@@ -50,15 +53,30 @@ def _peak_memory_mb() -> float:
 
 
 def scene_cads(data: Dataset, id_scan: str, pool: int | None, seed: int, index: int) -> list[CadModel]:
-    """The scene's own CAD set (capped by appearances) or a random pool from the dataset's library."""
-    if pool is not None:
-        return random_pool(data.shapenet_root, pool, seed=seed * 100_003 + index,
-                           symmetries=_annotated_symmetries(data))
+    """The scene's own CAD set, each model capped at its appearances; or, with ``pool``, a pool
+    of that many models: the scene's own (uncapped) and random others from the library.
+
+    The benchmark skips rows of models that are not in the scan's appearances, so a pool
+    without the scene's models could score nothing: the pool measures how well the right
+    models are found among distractors (the paper's unconstrained setting)."""
     counts = data.appearances().get(id_scan, {})
     syms = {m.key: m.sym for m in data.annotation(id_scan).models}
     library = data.library()
-    return [load_cad_model(library.get(*key.split("_", 1)).path, *key.split("_", 1), syms.get(key, "__SYM_NONE"), count)
-            for key, count in counts.items()]
+    own = [load_cad_model(library.get(*key.split("_", 1)).path, *key.split("_", 1), syms.get(key, "__SYM_NONE"),
+                          None if pool is not None else count) for key, count in counts.items()]
+    if pool is None:
+        return own
+    if pool < len(own):
+        raise ValueError(f"{id_scan} has {len(own)} models of its own, more than a pool of {pool}")
+    others = [e for e in library.entries() if e.key not in counts]
+    if pool - len(own) > len(others):
+        raise ValueError(f"a pool of {pool} models was asked for, but the library {library.root} holds only "
+                         f"{len(others) + len(own)}")
+    rng = np.random.default_rng([seed, index])
+    pick = sorted(rng.choice(len(others), size=pool - len(own), replace=False))
+    all_syms = _annotated_symmetries(data)
+    return own + [load_cad_model(others[i].path, others[i].catid, others[i].id_cad,
+                                 all_syms.get(others[i].key, "__SYM_NONE")) for i in pick]
 
 
 def _annotated_symmetries(data: Dataset) -> dict[str, str]:
@@ -124,23 +142,65 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
     predictions = {i: read_predictions_csv(out / "predictions" / f"{i}.csv") for i in ids}
     appearances = data.appearances()
     evaluation = evaluate(annotations, predictions, appearances)
-    sweep = threshold_sweep(compute_errors(annotations, predictions, appearances))
+    all_errors = compute_errors(annotations, predictions, appearances)
+    sweep = threshold_sweep(all_errors)
+    scores = {i: [a.scores for a in read_result_json(out / "results" / f"{i}.json").alignments] for i in ids}
+    acceptance = {name: acceptance_sweep(all_errors, scores, name) for name in ACCEPTANCE_SCORES}
     plot_threshold_sweeps({label: sweep}, out / "thresholds.png")
     _plot_stages(per_scene, out / "stages.png")
     report = {
         "instance_average": evaluation.instance_average, "class_average": evaluation.class_average,
         "per_class": evaluation.per_class, "per_class_counts": evaluation.per_class_counts,
         "n_scenes": len(ids), "n_objects": evaluation.n_objects, "n_correct": evaluation.n_correct,
-        "cad_set": f"random pool of {pool}" if pool is not None else "the scene's own (cad_appearances)",
+        "cad_set": (f"a pool of {pool}: the scene's own models and random others" if pool is not None
+                    else "the scene's own (cad_appearances)"),
         "time_per_scene_s": _spread([s["seconds"] for s in per_scene]),
         "time_per_stage_s": {st: _spread([s["stages"][st] for s in per_scene]) for st in ("cad_models", *STAGES)},
         "peak_memory_mb": _peak_memory_mb(), "placed_per_scene": _spread([s["placed"] for s in per_scene]),
         "scenes": per_scene, "data": str(data.root), "split": split, "command": command or " ".join(sys.argv),
         "machine": machine(), "threshold_sweep": {k: [v[0].tolist(), v[1].tolist()] for k, v in sweep.items()},
+        "acceptance_sweep": acceptance,
+        "acceptance": {"min_confidence": settings.prune.min_confidence, "min_support": settings.prune.min_support,
+                       "max_objects": settings.prune.max_objects},
     }
     write_json(out / "report.json", report, indent=1)
     (out / "report.md").write_text(_markdown(report, evaluation))
     return report
+
+
+ACCEPTANCE_SCORES = ("support", "confidence")
+
+
+def acceptance_sweep(all_errors: list[ScanErrors], scores: dict[str, list[dict]], name: str,
+                     quantiles: int = 21) -> list[dict]:
+    """What a stricter acceptance threshold on one score of the placed models would give:
+    for thresholds at quantiles of that score, the models still placed, how many of them
+    match an annotated object (benchmark rules) and the precision and recall that makes."""
+    values = np.concatenate([[s.get(name, 0.0) for s in scores[e.id_scan]] for e in all_errors] or [[]])
+    n_gt = sum(len(e.gt_catids) for e in all_errors)
+    out = []
+    for threshold in np.unique(np.quantile(values, np.linspace(0, 1, quantiles))) if len(values) else []:
+        placed = correct = 0
+        for errors in all_errors:
+            keep = np.array([s.get(name, 0.0) >= threshold for s in scores[errors.id_scan]], dtype=bool)
+            placed += int(keep.sum())
+            correct += int((match_scan(_subset(errors, keep)) >= 0).sum())
+        out.append({"threshold": float(threshold), "placed": placed, "correct": correct,
+                    "precision": correct / max(placed, 1), "recall": correct / max(n_gt, 1)})
+    return out
+
+
+def _subset(errors: ScanErrors, keep: np.ndarray) -> ScanErrors:
+    """The scan's errors with only the kept rows, the appearance cap counted again over them."""
+    rows = [r for r, k in zip(errors.rows, keep) if k]
+    caps = Counter(r.key for r, a in zip(errors.rows, errors.allowed) if a)  # appearances, as the cap let them in
+    uses: Counter[str] = Counter()
+    allowed = np.zeros(len(rows), dtype=bool)
+    for i, row in enumerate(rows):
+        allowed[i] = uses[row.key] < caps[row.key]
+        uses[row.key] += 1
+    return ScanErrors(errors.id_scan, errors.gt_catids, rows, allowed, errors.same_category[keep],
+                      errors.translation[keep], errors.rotation[keep], errors.scale[keep])
 
 
 def _markdown(report: dict, evaluation) -> str:
@@ -153,6 +213,12 @@ def _markdown(report: dict, evaluation) -> str:
              f"| whole pipeline | {t['median']:.1f} | {t['min']:.1f} | {t['max']:.1f} |"]
     lines += [f"| {name} | {v['median']:.2f} | {v['min']:.2f} | {v['max']:.2f} |" for name, v in stages.items()]
     lines += ["", f"Peak memory: {report['peak_memory_mb']:.0f} MB (the whole benchmark process).", ""]
+    lines += ["Placed models against a stricter acceptance threshold on their support (the pairs whose "
+              "heatmap they hit); precision counts every placed model, recall every annotated object:", "",
+              "| min support | placed | correct | precision | recall |", "|---|---|---|---|---|"]
+    lines += [f"| {r['threshold']:.0f} | {r['placed']} | {r['correct']} | {100 * r['precision']:.1f} % | "
+              f"{100 * r['recall']:.1f} % |" for r in report["acceptance_sweep"]["support"]]
+    lines.append("")
     return "\n".join(lines)
 
 
