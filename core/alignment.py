@@ -19,7 +19,7 @@ same and the scale prior means the same for every model whatever the network's c
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -60,7 +60,6 @@ class Candidate:
     energy: float               # final E (heatmap part) over the model's pairs
     support: int                # pairs whose point lands where its heatmap is at least 0.5
     compatibility: float        # mean compatibility of the supporting pairs
-    figures: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- heatmaps
@@ -116,7 +115,7 @@ class _Problem:
     """All restarts of all models: restart k of model m has pose (R, t, log s)[m, k], and each
     pair p of model m contributes one residual to every restart of m. Arrays are laid out
     pair-major, (P, K, ...), so each heatmap is sampled at the K points of its model's restarts
-    in one grid_sample call, and the normal equations are summed per restart with index_add."""
+    in one grid_sample call; the 9x9 normal equations of all restarts come from one einsum."""
 
     def __init__(self, models: list[ModelCorrespondences], settings: AlignSettings):
         self.settings = settings
@@ -130,7 +129,7 @@ class _Problem:
         heat = torch.from_numpy(np.concatenate([m.heatmaps for m in models]).astype(np.float32))
         self.pyramid = heatmap_pyramid(heat, settings.levels)
 
-    def _per_restart(self, values: torch.Tensor) -> torch.Tensor:
+    def per_restart(self, values: torch.Tensor) -> torch.Tensor:
         """Sum (P, K, ...) over the pairs of each model: (M, K, ...)."""
         out = torch.zeros((self.n_models, *values.shape[1:]), dtype=values.dtype)
         return out.index_add_(0, self.pair_model, values)
@@ -166,7 +165,7 @@ class _Problem:
         return torch.einsum("mnki,mnkj->mkij", padded, padded), torch.einsum("mnki,mnk->mki", padded, res)
 
     def cost(self, r, logs, logs0):
-        return self._per_restart(r ** 2) + self.settings.scale_prior * ((logs - logs0) ** 2).sum(-1)
+        return self.per_restart(r ** 2) + self.settings.scale_prior * ((logs - logs0) ** 2).sum(-1)
 
     def solve(self, R, t, logs):
         """LM from the starts (M, K, ...), coarse to fine; returns the final poses and residuals."""
@@ -238,7 +237,7 @@ def align_models(models: list[ModelCorrespondences], settings: AlignSettings = A
         problem = _Problem(subset, settings)
         R, t, logs, valid = _starts(subset, settings)
         R, t, logs, r = problem.solve(R, t, logs)
-    energy = problem._per_restart(r ** 2).numpy()
+    energy = problem.per_restart(r ** 2).numpy()
     hit = (1 - r.numpy()) >= 0.5                                             # (P, K)
     pair_model = problem.pair_model.numpy()
     out = []
