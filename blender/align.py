@@ -147,6 +147,7 @@ def pipeline_settings(props) -> PipelineSettings:
     settings.min_compatibility = props.min_compatibility
     settings.prune.min_observed = props.min_observed
     settings.prune.suppression_radius = props.suppression_radius
+    settings.prune.min_support = props.min_support
     settings.prune.max_objects = props.max_objects or None
     return settings
 
@@ -269,8 +270,12 @@ def apply_result(context, inputs: AlignInputs, result: AlignmentResult, colour_b
             source = bpy.data.objects[oc.object_name]
             obj = bpy.data.objects.new(f"{source.name}.placed", source.data)
             obj.matrix_world = scene.matrix_of(a.pose.matrix() @ oc.normaliser)
-            for k, v in (("scan2cad_key", a.key), ("scan2cad_category", a.catid), ("scan2cad_id_cad", a.id_cad)):
+            obj["scan2cad_normaliser"] = oc.normaliser.reshape(-1).tolist()
+            for k, v in (("scan2cad_key", a.key), ("scan2cad_category", a.catid), ("scan2cad_catid", a.catid),
+                         ("scan2cad_id_cad", a.id_cad), ("scan2cad_index", result.alignments.index(a))):
                 obj[k] = v
+            obj["scan2cad_center"] = [float(c) for c in a.center]
+            obj["scan2cad_bbox"] = [float(c) for c in a.bbox]
             for name, value in a.scores.items():
                 obj[f"scan2cad_{name}"] = float(value)
             coll.objects.link(obj)
@@ -285,3 +290,27 @@ def apply_result(context, inputs: AlignInputs, result: AlignmentResult, colour_b
                 scan_obj.color = (*scan_obj.color[:3], 0.35)
                 scan_obj.display_type = "SOLID"
     return placed
+
+
+# --------------------------------------------------------------------------- reading results back
+def scene_alignments(context) -> list:
+    """The placed models of the scene as alignments (pose = the object's CAD frame -> scan),
+    best first, so they can be written as a benchmark CSV or result JSON; a model moved by
+    hand is written where it now is."""
+    from ..core.geometry import Pose
+    from ..core.results import Alignment
+
+    out = []
+    for obj in sorted(scene.cad_objects(context.scene), key=lambda o: o.get("scan2cad_index", 0)):
+        M = scene.matrix_world_array(obj)
+        if "scan2cad_normaliser" in obj:  # a Blender object: its CAD frame is the normalised local frame
+            M = M @ np.linalg.inv(np.array(obj["scan2cad_normaliser"], dtype=np.float64).reshape(4, 4))
+        scores = {k[len("scan2cad_"):]: float(obj[k]) for k in obj.keys()
+                  if k.startswith("scan2cad_") and isinstance(obj[k], float)}
+        key = str(obj[scene.PROP_KEY])
+        catid, id_cad = str(obj.get("scan2cad_catid", key.split("_", 1)[0])), str(obj.get("scan2cad_id_cad", key.split("_", 1)[-1]))
+        center = np.array(obj.get("scan2cad_center", [0.0, 0.0, 0.0]), dtype=np.float64)
+        bbox = np.array(obj.get("scan2cad_bbox", [0.5, 0.5, 0.5]), dtype=np.float64)
+        out.append(Alignment(catid, id_cad, Pose.from_matrix(M), center, bbox, str(obj.get("scan2cad_sym", "__SYM_NONE")),
+                             scores))
+    return out

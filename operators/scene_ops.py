@@ -85,3 +85,34 @@ class SCAN2CAD_OT_export_scene(bpy.types.Operator, ExportHelper):
             return _report_error(self, e)
         self.report({"INFO"}, f"Wrote {path}")
         return {"FINISHED"}
+
+
+class SCAN2CAD_OT_export_alignments(bpy.types.Operator, ExportHelper):
+    """Write the placed CAD models as a Scan2CAD benchmark CSV and a result JSON beside it"""
+
+    bl_idname = "scan2cad.export_alignments"
+    bl_label = "Export Alignments (CSV + JSON)"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".csv"
+    filter_glob: bpy.props.StringProperty(default="*.csv", options={"HIDDEN"})
+
+    def execute(self, context):
+        from pathlib import Path
+
+        from ..blender.align import scene_alignments
+        from ..core.results import AlignmentResult, write_predictions_csv, write_result_json
+
+        alignments = scene_alignments(context)
+        if not alignments:
+            self.report({"ERROR"}, "Nothing to export: no placed CAD models in the scene (Align CADs first)")
+            return {"CANCELLED"}
+        path = Path(self.filepath)
+        scan = scene.scan_objects(context.scene)
+        try:
+            write_predictions_csv(path, alignments)
+            write_result_json(path.with_suffix(".json"), AlignmentResult(scan[0].name if scan else path.stem, alignments))
+        except USER_ERRORS as e:
+            return _report_error(self, e)
+        self.report({"INFO"}, f"Wrote {len(alignments)} alignments to {path} and {path.with_suffix('.json').name}")
+        return {"FINISHED"}

@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import bpy
 
+from ..core.pruning import PruneSettings
+
+MIN_SUPPORT = PruneSettings.min_support  # the pipeline's default, so the panel and the CLI agree
+
 
 def _is_mesh(self, obj):
     return obj.type == "MESH"
@@ -54,6 +58,10 @@ class Scan2CADSettings(bpy.types.PropertyGroup):
     suppression_radius: bpy.props.FloatProperty(
         name="Spacing", default=0.3, min=0.0, unit="LENGTH",
         description="A placement closer than this to a better one is dropped")
+    min_support: bpy.props.IntProperty(
+        name="Min Support", default=MIN_SUPPORT, min=0,
+        description="A model is placed only where it explains at least this many keypoint correspondences "
+                    "(lower: more models, more of them wrong)")
     max_objects: bpy.props.IntProperty(name="Max Objects", default=0, min=0,
                                        description="Place at most this many models (0: no limit)")
     device: bpy.props.EnumProperty(name="Device", items=_devices, description="Where the network runs")
@@ -113,7 +121,7 @@ class SCAN2CAD_PT_main(bpy.types.Panel):
         box.label(text="Align", icon="SNAP_ON")
         col = box.column(align=True)
         for name in ("max_keypoints", "min_compatibility", "restarts", "min_observed", "suppression_radius",
-                     "max_objects", "device", "weights_path", "colour_by_confidence", "scan_display"):
+                     "min_support", "max_objects", "device", "weights_path", "colour_by_confidence", "scan_display"):
             col.prop(settings, name)
         if is_running():
             box.operator("scan2cad.cancel_align", icon="CANCEL")
@@ -135,3 +143,4 @@ class SCAN2CAD_PT_main(bpy.types.Panel):
         box.label(text="Export", icon="EXPORT")
         box.prop(settings, "export_with_scan")
         box.operator("scan2cad.export_scene", icon="EXPORT")
+        box.operator("scan2cad.export_alignments", icon="FILE_TEXT")

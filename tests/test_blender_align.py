@@ -43,6 +43,8 @@ def names():
 
 
 def test_align_cads_places_what_the_pipeline_finds(demo_scene):
+    before = names()
+    bpy.ops.ed.undo_push(message="before")
     assert bpy.ops.scan2cad.align() == {"FINISHED"}
     coll = bpy.data.collections[align.RESULT_COLLECTION]
     placed = sorted(coll.objects, key=lambda o: o["scan2cad_index"])
@@ -63,6 +65,11 @@ def test_align_cads_places_what_the_pipeline_finds(demo_scene):
     assert bpy.ops.scan2cad.align() == {"FINISHED"}
     assert len(bpy.data.collections[align.RESULT_COLLECTION].objects) == len(placed)
     assert sum(c.name.startswith(align.RESULT_COLLECTION) for c in bpy.data.collections) == 1
+    # One undo step takes it all back (Blender pushes the step after an UNDO operator run
+    # from the interface; called from Python it is pushed here).
+    bpy.ops.ed.undo_push(message="Align CADs")
+    bpy.ops.ed.undo()
+    assert names() == before
 
 
 def test_errors_and_cancel_leave_the_scene_unchanged(demo_scene, tmp_path):
@@ -165,3 +172,38 @@ def test_align_from_keypoint_pairs_poses_the_active_object(demo_scene):
     bpy.data.objects.remove(bpy.data.objects["Scan 6"])
     with pytest.raises(RuntimeError, match="at least 6"):
         bpy.ops.scan2cad.align_pairs()
+
+
+def test_placed_models_export_as_benchmark_csv_and_json(demo_scene, tmp_path):
+    from scan2cad.core.results import read_predictions_csv, read_result_json
+
+    data = Dataset(DEMO)
+    annotation = data.annotation(SCAN_ID)
+    library = data.library()
+    models = annotation.models[:3]
+    result = AlignmentResult(SCAN_ID, [Alignment(m.catid, m.id_cad, Pose.from_matrix(annotation.cad_to_scan(m)),
+                                                 m.center, m.bbox, m.sym, {"confidence": 0.7},
+                                                 str(library.get(m.catid, m.id_cad).path)) for m in models])
+    inputs = align.AlignInputs(SCAN_ID, None, [])
+    align.apply_result(bpy.context, inputs, result)
+    assert bpy.ops.scan2cad.export_alignments(filepath=str(tmp_path / "out.csv")) == {"FINISHED"}
+    rows = read_predictions_csv(tmp_path / "out.csv")
+    assert [r.key for r in rows] == [a.key for a in result.alignments]
+    for row, a in zip(rows, result.alignments):
+        assert np.allclose(row.pose.t, a.benchmark_pose().t, atol=1e-4)
+    back = read_result_json(tmp_path / "out.json")
+    assert back.alignments[0].scores["confidence"] == pytest.approx(0.7)
+
+
+def test_panel_defaults_are_the_pipelines():
+    from dataclasses import asdict
+
+    from scan2cad.core.pipeline import PipelineSettings
+
+    panel, pipeline = asdict(align.pipeline_settings(bpy.context.scene.scan2cad)), asdict(PipelineSettings())
+    for group in ("prune", "align", "keypoints"):
+        for name, value in pipeline[group].items():
+            # Blender keeps float properties in 32 bits.
+            expected = pytest.approx(value, rel=1e-6) if isinstance(value, float) else value
+            assert panel[group][name] == expected, (group, name)
+    assert panel["min_compatibility"] == pytest.approx(pipeline["min_compatibility"], rel=1e-6)
