@@ -23,14 +23,14 @@ def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
         description="Align the CAD models of --cad-dir to every scan of --scans and write each as .glb, .png and "
                     "result JSON with a summary.csv (conversion); or build the scene of one annotated scan (--data, "
                     "--scan), or of an alignment result JSON (--result), and export it.")
-    p.add_argument("--scans", help="conversion: a folder of scan meshes (.ply/.obj/.glb, searched recursively)")
+    p.add_argument("--scans", help="conversion: a folder of scan meshes (.ply/.obj/.glb, searched recursively); "
+                                   "with --data: the ScanNet-layout scans folder (default DATA/scans)")
     p.add_argument("--cad-dir", help="conversion: the CAD models (ShapeNet layout, or files grouped by subfolder)")
     p.add_argument("--out", help="conversion: output folder")
     p.add_argument("--weights", help="conversion: network weights (default: the shipped ones)")
     p.add_argument("--data", help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
     p.add_argument("--scan", help="scan id, e.g. scene0470_00")
     p.add_argument("--result", help="alignment result JSON to place instead of the annotation")
-    p.add_argument("--scans", help="ScanNet-layout scans folder (default DATA/scans)")
     p.add_argument("--shapenet", help="ShapeNet-layout CAD library (default DATA/shapenet)")
     p.add_argument("--glb", help="write the clean scene to this .glb")
     p.add_argument("--with-scan", action="store_true", help="include the scan mesh in the .glb")
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None, prog: str = "batch.py") -> int:
 
     parser = build_parser(prog)
     args = parser.parse_args(_script_args(argv))
-    conversion = args.scans is not None
+    conversion = args.data is None and (args.scans is not None or args.cad_dir is not None)
     if conversion and not (args.cad_dir and args.out):
         parser.error("converting a folder of scans needs --scans, --cad-dir and --out")
     if not conversion and not (args.data and args.scan):
