@@ -213,3 +213,22 @@ def test_pose_from_keypoint_pairs_by_cma_es():
     flat[:, 2] = 0
     with pytest.raises(ValueError, match="plane"):
         align_from_pairs(flat, scan)
+
+
+def test_bench_writes_the_report_contract(tmp_path):
+    import json
+
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(out), "--oracle"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert {"instance_average", "class_average", "per_class", "n_scenes", "time_per_scene_s", "peak_memory_mb"} <= set(report)
+    assert report["n_scenes"] == 1 and set(report["time_per_scene_s"]) >= {"median", "min", "max"}
+    assert 0 <= report["instance_average"] <= 1 and report["peak_memory_mb"] > 0
+    assert (out / "predictions" / f"{SCAN_ID}.csv").is_file() and (out / "thresholds.png").stat().st_size > 5000
+    # The CSVs score the same with scan2cad evaluate.
+    again = subprocess.run([sys.executable, "-m", "scan2cad", "evaluate", "--data", str(DEMO), "--predictions",
+                            str(out / "predictions"), "--json", str(tmp_path / "e.json")], capture_output=True, text=True)
+    assert again.returncode == 0
+    assert json.loads((tmp_path / "e.json").read_text())["instance_average"] == report["instance_average"]

@@ -1,4 +1,6 @@
 """The package, its manifest and its command line, without Blender."""
+import json
+import math
 import subprocess
 import sys
 import textwrap
@@ -77,4 +79,18 @@ def test_demo_data_regenerates_identically(tmp_path):
     for path in sorted((REPO / "demo").rglob("*")):
         if path.is_file() and path.name != "README.md":
             rel = path.relative_to(REPO / "demo")
-            assert (tmp_path / rel).read_bytes() == path.read_bytes(), rel
+            if path.suffix == ".json":
+                # Numbers may differ in their last bit between numpy/scipy builds; meshes must not.
+                assert _same_numbers(json.loads((tmp_path / rel).read_text()), json.loads(path.read_text())), rel
+            else:
+                assert (tmp_path / rel).read_bytes() == path.read_bytes(), rel
+
+
+def _same_numbers(a, b) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same_numbers(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_same_numbers(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, (int, float)):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-14)
+    return a == b

@@ -232,11 +232,13 @@ def test_training_samples_from_the_synthetic_dataset(tiny_dataset, tmp_path):
     # The in-memory store used for training holds the very same samples.
     store = SampleStore(tmp_path / "s")
     assert len(store) == report["samples"]
-    streamed = {(s["cad_key"], s["scan"].tobytes()): s for s in iterate_samples(tmp_path / "s", shuffle=False)}
+    streamed = {}  # one crop can pair with one model twice (a keypoint near two instances of it)
+    for s in iterate_samples(tmp_path / "s", shuffle=False):
+        streamed.setdefault((s["cad_key"], s["scan"].tobytes()), []).append(s)
     for i in range(0, len(store), 7):
         s = store.sample(i)
-        twin = streamed[(s["cad_key"], s["scan"].tobytes())]
-        assert s["label"] == twin["label"] and np.array_equal(s["heatmap"], twin["heatmap"])
+        twins = streamed[(s["cad_key"], s["scan"].tobytes())]
+        assert any(s["label"] == t["label"] and np.array_equal(s["heatmap"], t["heatmap"]) for t in twins)
 
 
 def test_stages_run_on_a_real_format_scan_mesh():
