@@ -27,12 +27,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# dist/scan2cad-<version>.zip, with the pure-Python wheel of trimesh that Blender lacks.
+# dist/scan2cad-<version>-<platform>.zip with the wheels of every dependency Blender lacks
+# (torch, scipy, trimesh, embreex, cma; about 250 MB for linux-x64). Other platforms:
+# make extension PLATFORMS="linux-x64 windows-x64 macos-arm64"
+PLATFORMS ?= linux-x64
 extension: $(STAMP)
-	rm -rf build/wheels
-	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d build/wheels \
-		"trimesh==$$($(BIN)/python -c 'import trimesh; print(trimesh.__version__)')"
-	$(BIN)/scan2cad extension --out dist --wheels build/wheels
+	$(BIN)/scan2cad extension --out dist $(foreach p,$(PLATFORMS),--platform $(p))
 
 # The shipped network weights (model/weights/), from nothing, in about 75 minutes on 2 cores:
 # a 40-scene synthetic dataset (CAD library seed 1), its training and validation samples,

@@ -9,6 +9,7 @@ per-axis scale; that start also makes the result independent of a poor initial g
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +42,9 @@ def similarity_fit(cad: np.ndarray, scan: np.ndarray) -> tuple[np.ndarray, np.nd
 def align_from_pairs(cad_points: np.ndarray, scan_points: np.ndarray, seed: int = 0,
                      max_evaluations: int = 6000) -> PairFit:
     """The pose mapping ``cad_points`` (N, 3, raw CAD frame) onto ``scan_points`` (N, 3)."""
-    import cma
+    with warnings.catch_warnings():  # cma warns at import when matplotlib (its plots) is absent, as in Blender
+        warnings.simplefilter("ignore", UserWarning)
+        import cma
 
     cad = np.asarray(cad_points, dtype=np.float64).reshape(-1, 3)
     scan = np.asarray(scan_points, dtype=np.float64).reshape(-1, 3)

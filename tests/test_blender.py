@@ -3,6 +3,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -258,25 +259,56 @@ zip_path, demo, scan_id, n_models = sys.argv[1], sys.argv[2], sys.argv[3], int(s
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo='user_default', enable_on_install=True)
 modules = [a.module for a in bpy.context.preferences.addons]
 assert 'bl_ext.user_default.scan2cad' in modules, modules
-for op in ('import_scan', 'import_annotation', 'export_scene'):
+for op in ('import_scan', 'import_annotation', 'export_scene', 'align', 'align_pairs', 'export_alignments'):
     assert hasattr(bpy.ops.scan2cad, op), op
 assert hasattr(bpy.types, 'SCAN2CAD_PT_main')
 assert bpy.ops.scan2cad.import_annotation(dataset_dir=demo, scan_id=scan_id) == {'FINISHED'}
 placed = [o for o in bpy.data.objects if 'scan2cad_key' in o]
 assert len(placed) == n_models, len(placed)
+import torch, scipy, trimesh, embreex, cma
+print('DEPENDENCIES', *sorted({os.path.dirname(os.path.dirname(m.__file__)) for m in (torch, scipy, trimesh, embreex, cma)}))
+
+from bl_ext.user_default.scan2cad.blender import scene
+props = bpy.context.scene.scan2cad
+props.scan_object = scene.scan_objects(bpy.context.scene)[0]  # the annotation's scan
+props.cad_source = 'FOLDER'
+props.cad_folder = os.path.join(demo, 'shapenet')
+assert bpy.ops.scan2cad.align() == {'FINISHED'}
+print('ALIGNED', len(bpy.data.collections['Scan2CAD Result'].objects))
 import bl_ext.user_default.scan2cad as installed
 print('INSTALLED', os.path.dirname(installed.__file__))
 """
 
 
-def test_extension_zip_installs_with_blenders_installer(tmp_path):
-    from scan2cad.blender.extension import build_extension
+def _blender_like_site(folder):
+    """A site folder with what Blender's own Python holds (bpy, numpy, requests and their
+    kind) and none of the add-on's dependencies, which must then come from the zip's wheels."""
+    import importlib.metadata
 
-    zip_path = build_extension(REPO, tmp_path / "dist")
-    assert zip_path.name == "scan2cad-0.1.0.zip"
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "blender"))
-    proc = subprocess.run([sys.executable, "-c", INSTALL, str(zip_path), str(DEMO), SCAN_ID, str(N_MODELS)], capture_output=True, text=True,
-                          env=env, cwd=tmp_path)
+    folder.mkdir()
+    for name in ("bpy", "numpy", "requests", "urllib3", "idna", "certifi", "charset_normalizer", "zstandard"):
+        # Where the distribution installed the package (bpy.__file__ names an inner module).
+        source = Path(importlib.metadata.distribution(name.replace("_", "-")).locate_file(name))
+        (folder / name).symlink_to(source)
+        if (source.parent / f"{name}.libs").is_dir():
+            (folder / f"{name}.libs").symlink_to(source.parent / f"{name}.libs")
+    return folder
+
+
+def test_extension_zip_with_its_wheels_installs_and_aligns_in_a_bare_blender(tmp_path):
+    from scan2cad.blender.extension import build_extension, download_wheels, pinned_requirements
+
+    wheels = download_wheels("linux-x64", tmp_path / "wheels", pinned_requirements())
+    assert not [w for w in wheels if w.name.startswith("numpy-")]  # Blender ships numpy
+    zip_path = build_extension(REPO, tmp_path / "dist", wheels, "linux-x64")
+    assert zip_path.name == "scan2cad-0.1.0-linux_x64.zip"
+    # -S -s: none of this environment's site-packages, as in a Blender that lacks torch and scipy.
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "blender"),
+               PYTHONPATH=str(_blender_like_site(tmp_path / "site")))
+    proc = subprocess.run([sys.executable, "-S", "-s", "-c", INSTALL, str(zip_path), str(DEMO), SCAN_ID, str(N_MODELS)],
+                          capture_output=True, text=True, env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    installed = proc.stdout.split("INSTALLED")[1].strip()
-    assert installed.startswith(str(tmp_path / "blender"))  # the zip's copy ran, not this checkout
+    out = dict(line.split(" ", 1) for line in proc.stdout.splitlines() if line.split(" ", 1)[0].isupper() and " " in line)
+    assert out["INSTALLED"].startswith(str(tmp_path / "blender"))  # the zip's copy ran, not this checkout
+    assert all(d.startswith(str(tmp_path / "blender")) for d in out["DEPENDENCIES"].split())  # from the wheels
+    assert int(out["ALIGNED"]) > 0
