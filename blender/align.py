@@ -314,3 +314,22 @@ def scene_alignments(context) -> list:
         out.append(Alignment(catid, id_cad, Pose.from_matrix(M), center, bbox, str(obj.get("scan2cad_sym", "__SYM_NONE")),
                              scores))
     return out
+
+
+def scene_annotation(context, id_scan: str):
+    """The placed models of the scene as a Scan2CAD annotation of ``id_scan`` (scan frame =
+    world frame), with the keypoint pairs of the models posed from hand-marked pairs."""
+    from ..core.annotations import AnnotatedModel, ScanAnnotation
+    from ..core.geometry import Pose
+
+    models = []
+    objects = sorted(scene.cad_objects(context.scene), key=lambda o: o.get("scan2cad_index", 0))
+    for obj, a in zip(objects, scene_alignments(context)):
+        model = AnnotatedModel(a.catid, a.id_cad, a.sym, a.pose, a.center, a.bbox)
+        if "scan2cad_keypoints_cad" in obj and "scan2cad_keypoints_scan" in obj:
+            local = np.array(obj["scan2cad_keypoints_cad"], dtype=np.float64).reshape(-1, 3)
+            M = scene.matrix_world_array(obj)
+            model.keypoints_cad = local @ M[:3, :3].T + M[:3, 3]  # the format keeps them in the world frame
+            model.keypoints_scan = np.array(obj["scan2cad_keypoints_scan"], dtype=np.float64).reshape(-1, 3)
+        models.append(model)
+    return ScanAnnotation(id_scan, Pose(np.zeros(3), np.array([1.0, 0, 0, 0]), np.ones(3)), models)

@@ -12,6 +12,7 @@ CLASSES = (
     scene_ops.SCAN2CAD_OT_import_annotation,
     scene_ops.SCAN2CAD_OT_export_scene,
     scene_ops.SCAN2CAD_OT_export_alignments,
+    scene_ops.SCAN2CAD_OT_export_annotation,
     align_ops.SCAN2CAD_OT_align,
     align_ops.SCAN2CAD_OT_cancel_align,
     pairs_ops.SCAN2CAD_OT_align_pairs,

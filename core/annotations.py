@@ -174,6 +174,16 @@ def write_annotations(path: str | Path, scans: list[ScanAnnotation]) -> None:
     write_json(path, annotations_to_json(scans))
 
 
+def merge_into_annotations(path: str | Path, scan: ScanAnnotation) -> int:
+    """Add one scan's annotation to ``full_annotations.json`` (created if missing), replacing
+    an earlier entry of the same scan and keeping the others, so a dataset can be annotated
+    scan by scan. Returns how many scans the file then holds; a corrupt file is not overwritten."""
+    path = Path(path)
+    scans = [s for s in read_annotations(path) if s.id_scan != scan.id_scan] if path.is_file() else []
+    write_annotations(path, scans + [scan])
+    return len(scans) + 1
+
+
 # --------------------------------------------------------------------------- appearances
 def derive_appearances(scans: list[ScanAnnotation]) -> dict[str, dict[str, int]]:
     return {scan.id_scan: scan.appearances() for scan in scans}

@@ -116,3 +116,39 @@ class SCAN2CAD_OT_export_alignments(bpy.types.Operator, ExportHelper):
             return _report_error(self, e)
         self.report({"INFO"}, f"Wrote {len(alignments)} alignments to {path} and {path.with_suffix('.json').name}")
         return {"FINISHED"}
+
+
+class SCAN2CAD_OT_export_annotation(bpy.types.Operator, ExportHelper):
+    """Add the placed CAD models (with their hand-marked keypoint pairs) to a full_annotations.json as the scan's annotation"""
+
+    bl_idname = "scan2cad.export_annotation"
+    bl_label = "Export Annotation (full_annotations.json)"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".json"
+    filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
+    scan_id: bpy.props.StringProperty(name="Scan ID", description="Id of the scan (default: the scan object's name)")
+
+    def invoke(self, context, event):
+        self.filepath = "full_annotations.json"
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        from ..blender.align import scene_annotation
+        from ..core.annotations import merge_into_annotations
+
+        scan = scene.scan_objects(context.scene)
+        id_scan = self.scan_id or (scan[0].name if scan else "")
+        if not id_scan:
+            self.report({"ERROR"}, "No scan in the scene to annotate: import the scan, or give its Scan ID")
+            return {"CANCELLED"}
+        annotation = scene_annotation(context, id_scan)
+        if not annotation.models:
+            self.report({"ERROR"}, "Nothing to export: no placed CAD models in the scene")
+            return {"CANCELLED"}
+        try:
+            n = merge_into_annotations(self.filepath, annotation)
+        except USER_ERRORS as e:
+            return _report_error(self, e)
+        self.report({"INFO"}, f"Wrote {len(annotation.models)} models of {id_scan} to {self.filepath} ({n} scans)")
+        return {"FINISHED"}

@@ -144,3 +144,4 @@ class SCAN2CAD_PT_main(bpy.types.Panel):
         box.prop(settings, "export_with_scan")
         box.operator("scan2cad.export_scene", icon="EXPORT")
         box.operator("scan2cad.export_alignments", icon="FILE_TEXT")
+        box.operator("scan2cad.export_annotation", icon="BOOKMARKS")

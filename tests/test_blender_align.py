@@ -207,3 +207,44 @@ def test_panel_defaults_are_the_pipelines():
             expected = pytest.approx(value, rel=1e-6) if isinstance(value, float) else value
             assert panel[group][name] == expected, (group, name)
     assert panel["min_compatibility"] == pytest.approx(pipeline["min_compatibility"], rel=1e-6)
+
+
+def test_hand_aligned_models_export_as_a_scan2cad_annotation(demo_scene, tmp_path):
+    from scan2cad.core.annotations import read_annotations, write_annotations
+
+    data = Dataset(DEMO)
+    annotation = data.annotation(SCAN_ID)
+    library = data.library()
+    models = annotation.models[:2]
+    result = AlignmentResult(SCAN_ID, [Alignment(m.catid, m.id_cad, Pose.from_matrix(annotation.cad_to_scan(m)),
+                                                 m.center, m.bbox, m.sym, {}, str(library.get(m.catid, m.id_cad).path))
+                                       for m in models])
+    first = align.apply_result(bpy.context, align.AlignInputs(SCAN_ID, None, []), result)[0]
+    # Six pairs marked where the first model already sits: posing from them keeps it there.
+    M = np.array(first.matrix_world)
+    rng = np.random.default_rng(0)
+    local = rng.uniform(-0.3, 0.3, (6, 3))
+    world = local @ M[:3, :3].T + M[:3, 3]
+    for n, p in enumerate(world, 1):
+        for name in (f"CAD {n}", f"Scan {n}"):
+            empty = bpy.data.objects.new(name, None)
+            empty.location = p
+            bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = first
+    assert bpy.ops.scan2cad.align_pairs() == {"FINISHED"}
+    # The file already holds another scan: it is kept, and exporting twice does not duplicate.
+    path = tmp_path / "full_annotations.json"
+    other = read_annotations(data.annotations_path)[0]
+    other.id_scan = "scene0001_00"
+    write_annotations(path, [other])
+    for _ in range(2):
+        assert bpy.ops.scan2cad.export_annotation(filepath=str(path), scan_id=SCAN_ID) == {"FINISHED"}
+    scans = {s.id_scan: s for s in read_annotations(path)}
+    assert set(scans) == {"scene0001_00", SCAN_ID}
+    exported = scans[SCAN_ID]
+    assert [m.key for m in exported.models] == [m.key for m in models]
+    for m, truth in zip(exported.models, models):
+        assert np.allclose(exported.cad_to_scan(m), annotation.cad_to_scan(truth), atol=2e-3)
+    assert len(exported.models[0].keypoints_scan) == 6 and len(exported.models[1].keypoints_scan) == 0
+    assert np.allclose(exported.models[0].keypoints_scan, world, atol=1e-5)
+    assert np.allclose(exported.models[0].keypoints_cad, world, atol=3e-3)  # posed CAD points land on the scan's
