@@ -226,6 +226,11 @@ def test_bench_writes_the_report_contract(tmp_path):
     assert {"instance_average", "class_average", "per_class", "n_scenes", "time_per_scene_s", "peak_memory_mb"} <= set(report)
     assert report["n_scenes"] == 1 and set(report["time_per_scene_s"]) >= {"median", "min", "max"}
     assert 0 <= report["instance_average"] <= 1 and report["peak_memory_mb"] > 0
+    # The acceptance sweep starts from every placed model (the benchmark's own count) and
+    # loses placements and correct ones as the threshold rises.
+    sweep = report["acceptance_sweep"]["support"]
+    assert sweep[0]["placed"] == sum(s["placed"] for s in report["scenes"]) and sweep[0]["correct"] == report["n_correct"]
+    assert all(a["placed"] >= b["placed"] and a["correct"] >= b["correct"] for a, b in zip(sweep, sweep[1:]))
     assert (out / "predictions" / f"{SCAN_ID}.csv").is_file() and (out / "thresholds.png").stat().st_size > 5000
     # The CSVs score the same with scan2cad evaluate.
     again = subprocess.run([sys.executable, "-m", "scan2cad", "evaluate", "--data", str(DEMO), "--predictions",

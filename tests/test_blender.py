@@ -312,3 +312,18 @@ def test_extension_zip_with_its_wheels_installs_and_aligns_in_a_bare_blender(tmp
     assert out["INSTALLED"].startswith(str(tmp_path / "blender"))  # the zip's copy ran, not this checkout
     assert all(d.startswith(str(tmp_path / "blender")) for d in out["DEPENDENCIES"].split())  # from the wheels
     assert int(out["ALIGNED"]) > 0
+
+
+def test_unregister_leaves_nothing_behind_and_register_again_works():
+    from scan2cad.blender import registration
+
+    exposed = [cls.__name__ for cls in registration.CLASSES if cls.__name__.startswith("SCAN2CAD_")]
+    scan2cad.unregister()
+    try:
+        assert not hasattr(bpy.types.Scene, "scan2cad")
+        assert not [cls for cls in registration.CLASSES if cls.is_registered]
+        assert not [n for n in exposed if hasattr(bpy.types, n)]  # operators and the panel
+    finally:
+        scan2cad.register()
+    assert all(cls.is_registered for cls in registration.CLASSES) and all(hasattr(bpy.types, n) for n in exposed)
+    assert bpy.context.scene.scan2cad.cad_source == "FOLDER"

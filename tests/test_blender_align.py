@@ -38,6 +38,15 @@ def demo_scene():
     yield scan
 
 
+def annotated_result(n: int, scores: dict | None = None) -> AlignmentResult:
+    """The first ``n`` annotated models of the demo scan as an alignment result, at their true poses."""
+    data = Dataset(DEMO)
+    annotation, library = data.annotation(SCAN_ID), data.library()
+    return AlignmentResult(SCAN_ID, [Alignment(m.catid, m.id_cad, Pose.from_matrix(annotation.cad_to_scan(m)), m.center,
+                                               m.bbox, m.sym, dict(scores or {}), str(library.get(m.catid, m.id_cad).path))
+                                     for m in annotation.models[:n]])
+
+
 def names():
     return {k: sorted(i.name for i in getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
 
@@ -177,13 +186,7 @@ def test_align_from_keypoint_pairs_poses_the_active_object(demo_scene):
 def test_placed_models_export_as_benchmark_csv_and_json(demo_scene, tmp_path):
     from scan2cad.core.results import read_predictions_csv, read_result_json
 
-    data = Dataset(DEMO)
-    annotation = data.annotation(SCAN_ID)
-    library = data.library()
-    models = annotation.models[:3]
-    result = AlignmentResult(SCAN_ID, [Alignment(m.catid, m.id_cad, Pose.from_matrix(annotation.cad_to_scan(m)),
-                                                 m.center, m.bbox, m.sym, {"confidence": 0.7},
-                                                 str(library.get(m.catid, m.id_cad).path)) for m in models])
+    result = annotated_result(3, {"confidence": 0.7})
     inputs = align.AlignInputs(SCAN_ID, None, [])
     align.apply_result(bpy.context, inputs, result)
     assert bpy.ops.scan2cad.export_alignments(filepath=str(tmp_path / "out.csv")) == {"FINISHED"}
@@ -214,11 +217,8 @@ def test_hand_aligned_models_export_as_a_scan2cad_annotation(demo_scene, tmp_pat
 
     data = Dataset(DEMO)
     annotation = data.annotation(SCAN_ID)
-    library = data.library()
     models = annotation.models[:2]
-    result = AlignmentResult(SCAN_ID, [Alignment(m.catid, m.id_cad, Pose.from_matrix(annotation.cad_to_scan(m)),
-                                                 m.center, m.bbox, m.sym, {}, str(library.get(m.catid, m.id_cad).path))
-                                       for m in models])
+    result = annotated_result(2)
     first = align.apply_result(bpy.context, align.AlignInputs(SCAN_ID, None, []), result)[0]
     # Six pairs marked where the first model already sits: posing from them keeps it there.
     M = np.array(first.matrix_world)
