@@ -37,7 +37,6 @@ from ..core.plots import plot_threshold_sweeps
 from ..core.progress import Progress
 from ..core.results import (
     read_predictions_csv,
-    read_result_json,
     write_predictions_csv,
     write_result_json,
 )
@@ -119,6 +118,7 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
     (out / "results").mkdir(parents=True, exist_ok=True)
     bar = Progress(len(ids), "bench") if progress else None
     per_scene = []
+    scores: dict[str, list[dict]] = {}  # each placed model's figures, in CSV row order
     for index, id_scan in enumerate(ids):
         started = time.perf_counter()
         cads = scene_cads(data, id_scan, pool, seed, index)
@@ -131,6 +131,7 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
         result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
         write_predictions_csv(out / "predictions" / f"{id_scan}.csv", result.alignments)
         write_result_json(out / "results" / f"{id_scan}.json", result)
+        scores[id_scan] = [a.scores for a in result.alignments]
         stages = {"cad_models": cad_seconds, **result.info["seconds"]}
         per_scene.append({"id_scan": id_scan, "seconds": sum(stages.values()), "stages": stages,
                           "placed": len(result.alignments), "cad_models": len(cads),
@@ -144,7 +145,6 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
     evaluation = evaluate(annotations, predictions, appearances)
     all_errors = compute_errors(annotations, predictions, appearances)
     sweep = threshold_sweep(all_errors)
-    scores = {i: [a.scores for a in read_result_json(out / "results" / f"{i}.json").alignments] for i in ids}
     acceptance = {name: acceptance_sweep(all_errors, scores, name) for name in ACCEPTANCE_SCORES}
     plot_threshold_sweeps({label: sweep}, out / "thresholds.png")
     _plot_stages(per_scene, out / "stages.png")

@@ -293,27 +293,32 @@ def apply_result(context, inputs: AlignInputs, result: AlignmentResult, colour_b
 
 
 # --------------------------------------------------------------------------- reading results back
-def scene_alignments(context) -> list:
-    """The placed models of the scene as alignments (pose = the object's CAD frame -> scan),
-    best first, so they can be written as a benchmark CSV or result JSON; a model moved by
-    hand is written where it now is."""
+def _placed_objects(context) -> list:
+    """The scene's placed CAD models, best first."""
+    return sorted(scene.cad_objects(context.scene), key=lambda o: o.get("scan2cad_index", 0))
+
+
+def _alignment_of(obj):
+    """A placed object as an alignment (pose = its CAD frame -> scan), where it now stands."""
     from ..core.geometry import Pose
     from ..core.results import Alignment
 
-    out = []
-    for obj in sorted(scene.cad_objects(context.scene), key=lambda o: o.get("scan2cad_index", 0)):
-        M = scene.matrix_world_array(obj)
-        if "scan2cad_normaliser" in obj:  # a Blender object: its CAD frame is the normalised local frame
-            M = M @ np.linalg.inv(np.array(obj["scan2cad_normaliser"], dtype=np.float64).reshape(4, 4))
-        scores = {k[len("scan2cad_"):]: float(obj[k]) for k in obj.keys()
-                  if k.startswith("scan2cad_") and isinstance(obj[k], float)}
-        key = str(obj[scene.PROP_KEY])
-        catid, id_cad = str(obj.get("scan2cad_catid", key.split("_", 1)[0])), str(obj.get("scan2cad_id_cad", key.split("_", 1)[-1]))
-        center = np.array(obj.get("scan2cad_center", [0.0, 0.0, 0.0]), dtype=np.float64)
-        bbox = np.array(obj.get("scan2cad_bbox", [0.5, 0.5, 0.5]), dtype=np.float64)
-        out.append(Alignment(catid, id_cad, Pose.from_matrix(M), center, bbox, str(obj.get("scan2cad_sym", "__SYM_NONE")),
-                             scores))
-    return out
+    M = scene.matrix_world_array(obj)
+    if "scan2cad_normaliser" in obj:  # a Blender object: its CAD frame is the normalised local frame
+        M = M @ np.linalg.inv(np.array(obj["scan2cad_normaliser"], dtype=np.float64).reshape(4, 4))
+    scores = {k[len("scan2cad_"):]: float(obj[k]) for k in obj.keys()
+              if k.startswith("scan2cad_") and isinstance(obj[k], float)}
+    key = str(obj[scene.PROP_KEY])
+    catid, id_cad = str(obj.get("scan2cad_catid", key.split("_", 1)[0])), str(obj.get("scan2cad_id_cad", key.split("_", 1)[-1]))
+    center = np.array(obj.get("scan2cad_center", [0.0, 0.0, 0.0]), dtype=np.float64)
+    bbox = np.array(obj.get("scan2cad_bbox", [0.5, 0.5, 0.5]), dtype=np.float64)
+    return Alignment(catid, id_cad, Pose.from_matrix(M), center, bbox, str(obj.get("scan2cad_sym", "__SYM_NONE")), scores)
+
+
+def scene_alignments(context) -> list:
+    """The placed models of the scene as alignments, best first, so they can be written as a
+    benchmark CSV or result JSON; a model moved by hand is written where it now is."""
+    return [_alignment_of(obj) for obj in _placed_objects(context)]
 
 
 def scene_annotation(context, id_scan: str):
@@ -323,8 +328,8 @@ def scene_annotation(context, id_scan: str):
     from ..core.geometry import Pose
 
     models = []
-    objects = sorted(scene.cad_objects(context.scene), key=lambda o: o.get("scan2cad_index", 0))
-    for obj, a in zip(objects, scene_alignments(context)):
+    for obj in _placed_objects(context):
+        a = _alignment_of(obj)
         model = AnnotatedModel(a.catid, a.id_cad, a.sym, a.pose, a.center, a.bbox)
         if "scan2cad_keypoints_cad" in obj and "scan2cad_keypoints_scan" in obj:
             local = np.array(obj["scan2cad_keypoints_cad"], dtype=np.float64).reshape(-1, 3)
