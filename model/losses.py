@@ -32,7 +32,11 @@ def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, l
     zero = out["compat_logit"].sum() * 0.0
     losses = {"heatmap": zero, "compat": zero, "scale": zero}
     if positive.any():
-        logits = out["heatmap_logits"][positive].flatten(1)
+        # A network run with ``decode=positive`` returned the positives' heatmaps only.
+        if "decoded" in out and not torch.equal(out["decoded"], positive):
+            raise ValueError("the network decoded other samples than the positives")
+        logits = out["heatmap_logits"] if "decoded" in out else out["heatmap_logits"][positive]
+        logits = logits.flatten(1)
         target = heatmap[positive].flatten(1)
         weight = torch.where(target > POSITIVE_LEVEL, POSITIVE_WEIGHT, 1.0)
         bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="none").mean(1)

@@ -182,11 +182,23 @@ class CorrespondenceNet(nn.Module):
         # Scales are predicted as a factor around 1 (the paper does not force positivity either).
         return self.compatibility(z)[:, 0], 1.0 + self.scale(z)
 
-    def forward(self, scan_sdf, cad_df):
+    def forward(self, scan_sdf, cad_df, decode: torch.Tensor | None = None):
+        """``decode``: a boolean mask of the samples whose heatmaps are wanted (training needs
+        only the positives'; the decoder is most of the cost). ``heatmap_logits`` then holds
+        those rows only, and ``decoded`` the mask."""
         levels = self.encode_cad_levels(cad_df)
         z = self.join(self.encode_scan(scan_sdf), levels[-1])
         compat, scale = self.heads(z)
-        return {"heatmap_logits": self.decode(z, levels), "compat_logit": compat, "scale": scale}
+        out = {"compat_logit": compat, "scale": scale}
+        if decode is not None:
+            if not decode.any():
+                out["heatmap_logits"], out["decoded"] = z.new_zeros((0,) + (cad_df.shape[-1],) * 3), decode
+                return out
+            levels = [x[decode] for x in levels]
+            z = z[decode]
+            out["decoded"] = decode
+        out["heatmap_logits"] = self.decode(z, levels)
+        return out
 
 
 def heatmap_from_logits(logits: torch.Tensor) -> torch.Tensor:

@@ -72,6 +72,11 @@ def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: 
             step += 1
 
 
+def _channels_last(grids: torch.Tensor) -> torch.Tensor:
+    """(B, D, H, W) grids as (B, 1, D, H, W) in the channels-last layout the network was moved to."""
+    return grids[:, None].contiguous(memory_format=torch.channels_last_3d)
+
+
 def stack_samples(items):
     """A list of (scan, cad, heatmap, scale, label) samples as batched tensors."""
     scan, cad, heat, scale, label = zip(*items)
@@ -154,7 +159,8 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
-    net = CorrespondenceNet(CONFIGS[settings.config])
+    # Channels-last 3D tensors make the CPU convolutions (oneDNN) about a quarter faster.
+    net = CorrespondenceNet(CONFIGS[settings.config]).to(memory_format=torch.channels_last_3d)
     checkpoint = out / "checkpoint.pt"
     log_path = out / "train_log.csv"
     step = 0
@@ -203,7 +209,8 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
             for group in opt.param_groups:
                 group["lr"] = _lr_at(step, settings)
             scan, cad, heat, scale, label = next(stream)
-            losses = correspondence_loss(net(scan, cad), heat, scale, label, switches)
+            pred = net(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
+            losses = correspondence_loss(pred, heat, scale, label, switches)
             opt.zero_grad()
             losses["total"].backward()
             opt.step()
