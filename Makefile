@@ -13,7 +13,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# The CPU build of torch first, so nothing pulls a CUDA build of several GB.
 	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev,baselines]'
+	@# Open3D (the FPFH baseline) loads the system's libusb-1.0 on Linux; the rest works without it.
+	@ldconfig -p 2>/dev/null | grep -q libusb-1.0 || ! command -v apt-get >/dev/null || \
+		apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && \
+		apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1) || echo "note: libusb-1.0 is missing: the FPFH baseline cannot run"
 	touch $(STAMP)
 
 # Align the demo scan with every model of the demo's CAD library (36, of which 14 are in the

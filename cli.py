@@ -157,11 +157,17 @@ def _cmd_align(args) -> int:
     from .core.results import write_predictions_csv, write_result_json
     from .model.inference import Predictor
 
-    settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
     cads = _cad_set(args)
-    predictor = Predictor(weights=args.weights, device=args.device)
     id_scan = args.id or Path(args.scan).stem.replace("_vh_clean_2", "")
-    result = align_scene(args.scan, cads, predictor, settings, id_scan=id_scan, progress=_stage_printer(id_scan))
+    if args.method == "fpfh":
+        from .core.fpfh_baseline import align_scene_fpfh
+
+        result = align_scene_fpfh(args.scan, cads, _fpfh_settings(args), id_scan=id_scan, units=args.units,
+                                  progress=_stage_printer(id_scan))
+    else:
+        settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
+        predictor = Predictor(weights=args.weights, device=args.device)
+        result = align_scene(args.scan, cads, predictor, settings, id_scan=id_scan, progress=_stage_printer(id_scan))
     write_result_json(args.out, result)
     print(f"{id_scan}: {len(result.alignments)} CAD models placed ({len(cads)} tested, {result.info['keypoints']} "
           f"keypoints, {result.info['pairs_kept']} pairs kept) in {sum(result.info['seconds'].values()):.1f} s; "
@@ -180,9 +186,70 @@ def _cmd_align(args) -> int:
     return 0
 
 
-def _cmd_bench(args) -> int:
-    from .bench.pipeline import run_bench
+def _fpfh_settings(args):
+    from .core.fpfh_baseline import FpfhSettings
+    from .core.fileio import load_json
 
+    settings = FpfhSettings(class_scales=load_json(args.class_scales)["scales"]) if args.class_scales else FpfhSettings()
+    return _with_fpfh_options(settings, args.fpfh)
+
+
+def _with_fpfh_options(settings, options: list[str] | None):
+    """``--fpfh NAME=VALUE`` overrides of the baseline's settings (numbers only), for tuning."""
+    from dataclasses import fields
+
+    numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
+    for option in options or []:
+        name, _, value = option.partition("=")
+        if name not in numeric or not value:
+            raise ValueError(f"--fpfh {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
+        setattr(settings, name, (int if numeric[name] in ("int", int) else float)(value))
+    return settings
+
+
+def _cmd_class_scales(args) -> int:
+    from .core.datasets import Dataset
+    from .core.fileio import write_json
+    from .core.fpfh_baseline import class_average_scales
+
+    data = Dataset(args.data)
+    annotations = data.annotations()
+    scales = class_average_scales(annotations[i] for i in _split_ids(data, args.split))
+    write_json(args.out, {"command": "scan2cad " + " ".join(args.argv), "data": str(data.root), "split": args.split,
+                          "scales": scales}, indent=1)
+    for name, scale in scales.items():
+        print(f"{name}: {scale}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .bench.pipeline import METHODS, run_bench
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ValueError(f"unknown method {', '.join(unknown) or '(none)'}; --methods takes a comma-separated list "
+                         f"of {', '.join(METHODS)}")
+    if len(methods) > 1:
+        from .bench.compare import run_comparison
+
+        shared = _without_options(args.argv[1:], {"--methods": 1, "--out": 1, "--gallery": 1})
+        run_comparison(methods, args.out, shared, args.data, gallery_scenes=args.gallery,
+                       command="scan2cad " + " ".join(args.argv))
+        print((Path(args.out) / "report.md").read_text())
+        return 0
+    if methods[0] == "fpfh":
+        from .bench.pipeline import default_fpfh_settings
+        from .core.datasets import Dataset
+
+        fpfh = (_fpfh_settings(args) if args.class_scales
+                else _with_fpfh_options(default_fpfh_settings(Dataset(args.data)), args.fpfh))
+        run_bench(args.data, args.out, split=args.split, scenes=args.scenes, pool=args.pool, seed=args.seed,
+                  command="scan2cad " + " ".join(args.argv), label="FPFH + RANSAC", method="fpfh",
+                  fpfh_settings=fpfh)
+        print((Path(args.out) / "report.md").read_text())
+        return 0
     predictor = None
     if not args.oracle:
         from .model.inference import Predictor
@@ -192,11 +259,24 @@ def _cmd_bench(args) -> int:
 
     run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
               seed=args.seed, settings=_with_acceptance(PipelineSettings(), args),
-              command="scan2cad " + " ".join(sys.argv[1:]),
+              command="scan2cad " + " ".join(args.argv),
               label="oracle correspondences" if args.oracle else "scan2cad")
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.json'}")
     return 0
+
+
+def _without_options(argv: list[str], options: dict[str, int]) -> list[str]:
+    """``argv`` less the given options (each with its number of values, also as ``--opt=value``)."""
+    out, skip = [], 0
+    for arg in argv:
+        if skip:
+            skip -= 1
+        elif arg in options:
+            skip = options[arg]
+        elif not any(arg.startswith(o + "=") for o in options):
+            out.append(arg)
+    return out
 
 
 def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
@@ -253,6 +333,20 @@ def _build_platform_extension(args, root: Path, platform: str, requirements: lis
         wheels = download_wheels(platform, Path(args.wheel_cache, platform), requirements)
     path = build_extension(root, Path(args.out), wheels, platform)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MB, {len(wheels)} wheels)")
+
+
+def _method_arguments(p: argparse.ArgumentParser, name: str) -> None:
+    if name == "--method":
+        p.add_argument("--method", default="scan2cad", choices=["scan2cad", "fpfh"],
+                       help="scan2cad (the network, default) or fpfh (the paper's FPFH + RANSAC baseline; needs Open3D)")
+    else:
+        p.add_argument("--methods", default="scan2cad",
+                       help="comma-separated methods run on the same scenes: scan2cad (default), fpfh (the FPFH + "
+                            "RANSAC baseline; needs Open3D); several give a side-by-side report")
+    p.add_argument("--class-scales", help="fpfh: table of fixed class scales (scan2cad class-scales; default: the "
+                                          "dataset's training split in bench, the shipped table in align)")
+    p.add_argument("--fpfh", action="append", metavar="NAME=VALUE",
+                   help="fpfh: override one of the baseline's settings, e.g. feature_radius=0.3 (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -375,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     _acceptance_arguments(p)
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu; cuda where torch sees a GPU)")
+    _method_arguments(p, "--method")
     p.set_defaults(func=_cmd_align)
 
     p = sub.add_parser("bench", help="run the pipeline on a dataset's scenes and score it with the official rules",
@@ -394,7 +489,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", action="store_true",
                    help="use ground-truth correspondences instead of the network (measures alignment and pruning alone)")
     _acceptance_arguments(p)
+    _method_arguments(p, "--methods")
+    p.add_argument("--gallery", type=int, default=3, help="with several methods: scenes in the gallery (default 3)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("class-scales", help="class average scales of a dataset's scans (the FPFH baseline's fixed scales)",
+                       description="The mean per-axis scale of the annotated models of each benchmark class over a "
+                                   "split, as the JSON table --class-scales takes.")
+    p.add_argument("--data", required=True, help="dataset folder (full_annotations.json)")
+    p.add_argument("--split", default="train", help="split to average over (default train)")
+    p.add_argument("--out", required=True, help="the table (JSON)")
+    p.set_defaults(func=_cmd_class_scales)
 
     p = sub.add_parser("bench-stages", help="benchmark voxelisation, CAD distance fields and keypoints",
                        description="Time and peak memory of voxelising a simulated 10 m x 10 m x 3 m scan mesh, of "
@@ -428,6 +533,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return batch_main(argv[1:], prog="scan2cad scene")
     args = build_parser().parse_args(argv)
+    args.argv = list(argv)  # as given, for commands that pass their arguments on
     try:
         return int(args.func(args) or 0)
     except (FormatError, FileNotFoundError, KeyError, ValueError) as e:

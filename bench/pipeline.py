@@ -27,7 +27,6 @@ from ..core.datasets import Dataset
 from ..core.evaluate import ScanErrors, compute_errors, evaluate, format_table, match_scan, threshold_sweep
 from ..core.fileio import write_json
 from ..core.pipeline import (
-    STAGES,
     CadModel,
     PipelineSettings,
     align_scene,
@@ -78,6 +77,17 @@ def scene_cads(data: Dataset, id_scan: str, pool: int | None, seed: int, index: 
                                  all_syms.get(others[i].key, "__SYM_NONE")) for i in pick]
 
 
+def default_fpfh_settings(data: Dataset):
+    """The baseline's settings with the fixed scales of this dataset's training scans (the
+    paper's choice), or the shipped table when the dataset has no training split."""
+    from ..core.fpfh_baseline import FpfhSettings, class_average_scales
+
+    path = data.root / "splits" / "train.txt"
+    annotations = data.annotations()
+    train = [annotations[i] for i in path.read_text().split() if i in annotations] if path.is_file() else []
+    return FpfhSettings(class_scales=class_average_scales(train)) if train else FpfhSettings()
+
+
 def _annotated_symmetries(data: Dataset) -> dict[str, str]:
     syms = library_symmetries(data.shapenet_root)
     for scan in data.annotations().values():
@@ -100,7 +110,12 @@ def _spread(values: list[float]) -> dict:
 
 def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str | None = None, scenes: int | None = None,
               pool: int | None = None, seed: int = 0, settings: PipelineSettings | None = None,
-              command: str = "", label: str = "scan2cad", progress: bool = True) -> dict:
+              command: str = "", label: str = "scan2cad", progress: bool = True, method: str = "scan2cad",
+              fpfh_settings=None) -> dict:
+    """``method``: ``scan2cad`` (the pipeline with ``predictor``, or true correspondences
+    without one) or ``fpfh`` (the paper's FPFH + RANSAC baseline, :mod:`core.fpfh_baseline`)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     data = Dataset(data_dir)
     out = Path(out)
     settings = settings or PipelineSettings()
@@ -114,6 +129,8 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
     ids = ids[:scenes] if scenes else ids
     if not ids:
         raise ValueError(f"{data.root}: no scenes to run")
+    if method == "fpfh" and fpfh_settings is None:
+        fpfh_settings = default_fpfh_settings(data)
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     (out / "results").mkdir(parents=True, exist_ok=True)
     bar = Progress(len(ids), "bench") if progress else None
@@ -123,12 +140,17 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
         started = time.perf_counter()
         cads = scene_cads(data, id_scan, pool, seed, index)
         cad_seconds = time.perf_counter() - started
-        scene_predictor = predictor
-        if scene_predictor is None:  # ground-truth correspondences (bench --oracle)
-            from .oracle import OraclePredictor
+        if method == "fpfh":
+            from ..core.fpfh_baseline import align_scene_fpfh
 
-            scene_predictor = OraclePredictor(data.annotation(id_scan), [c.key for c in cads])
-        result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
+            result = align_scene_fpfh(_scan_input(data, id_scan), cads, fpfh_settings, id_scan=id_scan)
+        else:
+            scene_predictor = predictor
+            if scene_predictor is None:  # ground-truth correspondences (bench --oracle)
+                from .oracle import OraclePredictor
+
+                scene_predictor = OraclePredictor(data.annotation(id_scan), [c.key for c in cads])
+            result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
         write_predictions_csv(out / "predictions" / f"{id_scan}.csv", result.alignments)
         write_result_json(out / "results" / f"{id_scan}.json", result)
         scores[id_scan] = [a.scores for a in result.alignments]
@@ -155,9 +177,9 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
         "cad_set": (f"a pool of {pool}: the scene's own models and random others" if pool is not None
                     else "the scene's own (cad_appearances)"),
         "time_per_scene_s": _spread([s["seconds"] for s in per_scene]),
-        "time_per_stage_s": {st: _spread([s["stages"][st] for s in per_scene]) for st in ("cad_models", *STAGES)},
+        "time_per_stage_s": {st: _spread([s["stages"][st] for s in per_scene]) for st in per_scene[0]["stages"]},
         "peak_memory_mb": _peak_memory_mb(), "placed_per_scene": _spread([s["placed"] for s in per_scene]),
-        "scenes": per_scene, "data": str(data.root), "split": split, "command": command or " ".join(sys.argv),
+        "method": method, "label": label, "scenes": per_scene, "data": str(data.root), "split": split, "command": command or " ".join(sys.argv),
         "machine": machine(), "threshold_sweep": {k: [v[0].tolist(), v[1].tolist()] for k, v in sweep.items()},
         "acceptance_sweep": acceptance,
         "acceptance": {"min_confidence": settings.prune.min_confidence, "min_support": settings.prune.min_support,
@@ -168,6 +190,7 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
     return report
 
 
+METHODS = ("scan2cad", "fpfh")
 ACCEPTANCE_SCORES = ("support", "confidence")
 
 

@@ -79,6 +79,18 @@ class PipelineSettings:
     scan_units: str = "m"            # unit of a scan mesh's numbers: m, cm or mm
 
 
+def prepare_scan(scan: ScanSDF | str | Path, units: str = "m") -> tuple[ScanSDF, str]:
+    """The scan as an SDF (voxelising a mesh, reading a ``.vox``) and its path; an error for a
+    scan with no observed surface."""
+    scan_path = "" if isinstance(scan, ScanSDF) else str(scan)
+    if not isinstance(scan, ScanSDF):
+        scan = load_scan_sdf(scan, units=units)
+    observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
+    if observed == 0:
+        raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
+    return scan, scan_path
+
+
 def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: CorrespondencePredictor,
                 settings: PipelineSettings = PipelineSettings(), id_scan: str = "",
                 progress: Callable[[str, float], None] | None = None,
@@ -102,12 +114,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
         if cancel and cancel():
             raise Cancelled(f"cancelled after {stage}")
 
-    scan_path = "" if isinstance(scan, ScanSDF) else str(scan)
-    if not isinstance(scan, ScanSDF):
-        scan = load_scan_sdf(scan, units=settings.scan_units)
-    observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
-    if observed == 0:
-        raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
+    scan, scan_path = prepare_scan(scan, settings.scan_units)
     done("voxelize")
 
     keypoints = harris_keypoints(scan, settings.keypoints).positions
