@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# The CPU build of torch first, so nothing pulls a CUDA build of several GB.
 	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev,baselines]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[blender,dev,baselines,ray]'
 	@# Open3D (the FPFH baseline) loads the system's libusb-1.0 on Linux; the rest works without it.
 	@ldconfig -p 2>/dev/null | grep -q libusb-1.0 || ! command -v apt-get >/dev/null || \
 		apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && \

@@ -186,6 +186,25 @@ def _cmd_align(args) -> int:
     return 0
 
 
+def _cmd_batch(args) -> int:
+    from .convert.run import run_batch
+    from .convert.scans import list_scans
+    from .core.pipeline import PipelineSettings
+
+    tasks = list_scans(args.scans)
+    cads = _cad_set(args)
+    summary = run_batch(tasks, cads, args.out, weights=args.weights, settings=_with_acceptance(PipelineSettings(), args),
+                        workers=args.workers, ray_address=args.ray, glb=args.glb, worker_memory_gb=args.worker_memory_gb,
+                        retries=args.retries)
+    for row in summary["rows"]:
+        if row["status"] == "failed":
+            print(f"{row['scan']}: failed: {row['error']}", file=sys.stderr)
+    rate = f", {summary['scans_per_hour']:.0f} scans/h" if summary["scans_per_hour"] else ""
+    print(f"{summary['converted']} converted, {summary['skipped']} done before, {summary['failed']} failed, of "
+          f"{len(tasks)} scans in {summary['seconds']:.0f} s{rate}; summary: {Path(args.out) / 'summary.csv'}")
+    return 1 if summary["failed"] else 0
+
+
 def _fpfh_settings(args):
     from .core.fpfh_baseline import FpfhSettings
     from .core.fileio import load_json
@@ -492,6 +511,33 @@ def build_parser() -> argparse.ArgumentParser:
     _method_arguments(p, "--methods")
     p.add_argument("--gallery", type=int, default=3, help="with several methods: scenes in the gallery (default 3)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("batch", help="convert many scans: each to its result JSON, benchmark CSV and .glb (here or on Ray)",
+                       description="Every scan of --scans (a folder, searched recursively, or a list file) aligned with "
+                                   "the CAD set, each to OUT/NAME.json, OUT/NAME.csv and OUT/NAME.glb, with OUT/summary.csv. "
+                                   "Outputs are written atomically; a rerun skips finished scans; a failed scan is "
+                                   "recorded and the rest go on. With --ray the scans run as Ray actors (the network "
+                                   "loaded once per worker, the CAD distance fields shared through the object store).")
+    p.add_argument("--scans", required=True, help="folder of scans (.ply/.obj/.glb/.vox) or a file listing them")
+    p.add_argument("--cad-dir", help="ShapeNet-layout folder: all its models")
+    p.add_argument("--cads", nargs="+", help="CAD files chosen by hand")
+    p.add_argument("--pool", type=int, help="a random pool of N models from --library")
+    p.add_argument("--library", help="ShapeNet-layout library for --pool")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--ray", metavar="local|auto|ADDRESS",
+                   help="run on Ray: local (a Ray instance on this machine), auto (this machine's cluster), or a "
+                        "cluster address (HOST:6379, ray://HOST:10001); default: without Ray, on this machine")
+    p.add_argument("--workers", type=int, help="workers (default: 1 here; with --ray one per CPU of the cluster, "
+                                               "each worker's CPUs = cluster CPUs / workers)")
+    p.add_argument("--worker-memory-gb", type=float, default=3.0,
+                   help="memory each Ray worker declares (default 3; docs/BENCHMARKS.md has what a scan needs)")
+    p.add_argument("--retries", type=int, default=2, help="Ray: restarts of a lost worker and retries of its scan")
+    p.add_argument("--glb", default="auto", choices=["auto", "blender", "trimesh"],
+                   help="the .glb writer: Blender's exporter (the bpy module), trimesh's, or auto (Blender if present)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    _acceptance_arguments(p)
+    p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("class-scales", help="class average scales of a dataset's scans (the FPFH baseline's fixed scales)",
                        description="The mean per-axis scale of the annotated models of each benchmark class over a "
