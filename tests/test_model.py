@@ -42,6 +42,22 @@ def _batch(n=4, positives=2):
     return torch.randn(n, 64, 64, 64) * 0.05, torch.rand(n, 32, 32, 32) * 4, heat, torch.ones(n, 3) * 1.2, label
 
 
+def test_decoding_only_the_positives_gives_their_heatmaps_and_the_same_loss():
+    net = CorrespondenceNet(CONFIGS["small"]).eval()  # eval: batch norm must not see the batch
+    scan, cad, heat, scale, label = _batch()
+    with torch.no_grad():
+        full = net(scan, cad)
+        part = net(scan, cad, decode=label > 0.5)
+        none = net(scan, cad, decode=torch.zeros(4, dtype=torch.bool))
+    assert part["heatmap_logits"].shape == (2, 32, 32, 32) and none["heatmap_logits"].shape == (0, 32, 32, 32)
+    assert torch.allclose(part["heatmap_logits"], full["heatmap_logits"][:2], atol=1e-5)
+    assert torch.equal(part["compat_logit"], full["compat_logit"])
+    a, b = correspondence_loss(full, heat, scale, label), correspondence_loss(part, heat, scale, label)
+    assert torch.isclose(a["total"], b["total"], rtol=1e-5)
+    with pytest.raises(ValueError, match="other samples"):
+        correspondence_loss(part, heat, scale, torch.tensor([1.0, 0.0, 1.0, 0.0]))
+
+
 def test_heatmap_and_scale_losses_are_masked_to_positives():
     net = CorrespondenceNet(CONFIGS["small"])
     scan, cad, heat, scale, label = _batch()
