@@ -233,7 +233,9 @@ def _cmd_class_scales(args) -> int:
 
     data = Dataset(args.data)
     annotations = data.annotations()
-    scales = class_average_scales(annotations[i] for i in _split_ids(data, args.split))
+    scales = class_average_scales(annotations[i] for i in _split_ids(data, args.split) if i in annotations)
+    if not scales:
+        raise ValueError(f"{data.annotations_path}: no annotated scan of split {args.split!r}, so no scales to average")
     write_json(args.out, {"command": "scan2cad " + " ".join(args.argv), "data": str(data.root), "split": args.split,
                           "scales": scales}, indent=1)
     for name, scale in scales.items():
@@ -255,31 +257,29 @@ def _cmd_bench(args) -> int:
 
         shared = _without_options(args.argv[1:], {"--methods": 1, "--out": 1, "--gallery": 1})
         run_comparison(methods, args.out, shared, args.data, gallery_scenes=args.gallery,
-                       command="scan2cad " + " ".join(args.argv))
+                       command="scan2cad " + " ".join(args.argv), scans=args.scans, shapenet=args.shapenet)
         print((Path(args.out) / "report.md").read_text())
         return 0
+    common = dict(split=args.split, scenes=args.scenes, pool=args.pool, seed=args.seed, scans=args.scans,
+                  shapenet=args.shapenet, command="scan2cad " + " ".join(args.argv))
     if methods[0] == "fpfh":
         from .bench.pipeline import default_fpfh_settings
         from .core.datasets import Dataset
 
-        fpfh = (_fpfh_settings(args) if args.class_scales
-                else _with_fpfh_options(default_fpfh_settings(Dataset(args.data)), args.fpfh))
-        run_bench(args.data, args.out, split=args.split, scenes=args.scenes, pool=args.pool, seed=args.seed,
-                  command="scan2cad " + " ".join(args.argv), label="FPFH + RANSAC", method="fpfh",
-                  fpfh_settings=fpfh)
-        print((Path(args.out) / "report.md").read_text())
-        return 0
-    predictor = None
-    if not args.oracle:
-        from .model.inference import Predictor
+        fpfh = (_fpfh_settings(args) if args.class_scales else
+                _with_fpfh_options(default_fpfh_settings(Dataset(args.data, scans=args.scans, shapenet=args.shapenet)),
+                                   args.fpfh))
+        run_bench(args.data, args.out, method="fpfh", label="FPFH + RANSAC", fpfh_settings=fpfh, **common)
+    else:
+        from .core.pipeline import PipelineSettings
 
-        predictor = Predictor(weights=args.weights, device=args.device)
-    from .core.pipeline import PipelineSettings
+        predictor = None
+        if not args.oracle:
+            from .model.inference import Predictor
 
-    run_bench(args.data, args.out, predictor, split=args.split, scenes=args.scenes, pool=args.pool,
-              seed=args.seed, settings=_with_acceptance(PipelineSettings(), args),
-              command="scan2cad " + " ".join(args.argv),
-              label="oracle correspondences" if args.oracle else "scan2cad")
+            predictor = Predictor(weights=args.weights, device=args.device)
+        run_bench(args.data, args.out, predictor, settings=_with_acceptance(PipelineSettings(), args),
+                  label="oracle correspondences" if args.oracle else "scan2cad", **common)
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.json'}")
     return 0
@@ -316,7 +316,8 @@ def _with_acceptance(settings, args):
 def _split_ids(data, split: str | None) -> list[str]:
     if not split:
         return list(data.annotations())
-    path = data.root / "splits" / f"{split}.txt"
+    # A split's name (DATA/splits/NAME.txt) or a list file of scan ids (ScanNet's scannetv2_train.txt).
+    path = Path(split) if split.endswith(".txt") else data.root / "splits" / f"{split}.txt"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no split list (the dataset has splits/train.txt, val.txt, test.txt?)")
     return path.read_text().split()
@@ -498,7 +499,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "plots (report.json, report.md, thresholds.png, stages.png).")
     p.add_argument("--data", required=True, help="dataset folder (full_annotations.json, scans/, shapenet/)")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--split", help="train, val or test (default: every annotated scene)")
+    p.add_argument("--split", help="train, val or test (DATA/splits/NAME.txt), or a list file of scan ids such as "
+                                   "ScanNet's scannetv2_val.txt (default: every annotated scene)")
+    p.add_argument("--scans", help="ScanNet-layout scans folder (default DATA/scans)")
+    p.add_argument("--shapenet", help="ShapeNet-layout CAD library (default DATA/shapenet)")
     p.add_argument("--scenes", type=int, help="only the first K scenes")
     p.add_argument("--pool", type=int,
                    help="a pool of N models per scene: its own models and random others from the library")

@@ -24,7 +24,8 @@ TABLE_NAMES = {"scan2cad": "Scan2CAD (ours)", "fpfh": "FPFH + RANSAC (baseline)"
 
 
 def run_comparison(methods: list[str], out: str | Path, bench_args: list[str], data: str | Path,
-                   gallery_scenes: int = 3, command: str = "") -> dict:
+                   gallery_scenes: int = 3, command: str = "", scans: str | Path | None = None,
+                   shapenet: str | Path | None = None) -> dict:
     """``bench_args``: the arguments every method's ``scan2cad bench`` shares (data, split, pool ...)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -40,7 +41,7 @@ def run_comparison(methods: list[str], out: str | Path, bench_args: list[str], d
     sweeps = {TABLE_NAMES.get(m, m): {k: (np.asarray(v[0]), np.asarray(v[1])) for k, v in r["threshold_sweep"].items()}
               for m, r in reports.items()}
     plot_threshold_sweeps(sweeps, out / "thresholds.png", title="Accuracy against each threshold, per method")
-    gallery = render_gallery(data, out, methods, scenes[0][:gallery_scenes])
+    gallery = render_gallery(data, out, methods, scenes[0][:gallery_scenes], scans, shapenet)
     report = {
         "methods": methods, "n_scenes": len(scenes[0]), "scenes": scenes[0], "command": command,
         "machine": next(iter(reports.values()))["machine"], "gallery": gallery,
@@ -87,7 +88,8 @@ def comparison_markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def render_gallery(data: str | Path, out: Path, methods: list[str], scan_ids: list[str]) -> dict:
+def render_gallery(data: str | Path, out: Path, methods: list[str], scan_ids: list[str],
+                   scans: str | Path | None = None, shapenet: str | Path | None = None) -> dict:
     """One picture per scene and column (annotation, each method), rendered by Blender in a
     child process each (``scan2cad scene``), put together into ``gallery.png``."""
     try:
@@ -103,6 +105,8 @@ def render_gallery(data: str | Path, out: Path, methods: list[str], scan_ids: li
         for column in columns:
             png = folder / f"{id_scan}_{column}.png"
             args = ["--data", str(data), "--scan", id_scan, "--png", str(png), "--size", "640x480"]
+            args += ["--scans", str(scans)] if scans else []
+            args += ["--shapenet", str(shapenet)] if shapenet else []
             if column != "annotation":
                 args += ["--result", str(out / column / "results" / f"{id_scan}.json")]
             subprocess.run([sys.executable, "-m", "scan2cad", "scene", *args], check=True, capture_output=True)

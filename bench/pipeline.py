@@ -111,19 +111,21 @@ def _spread(values: list[float]) -> dict:
 def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str | None = None, scenes: int | None = None,
               pool: int | None = None, seed: int = 0, settings: PipelineSettings | None = None,
               command: str = "", label: str = "scan2cad", progress: bool = True, method: str = "scan2cad",
-              fpfh_settings=None) -> dict:
+              fpfh_settings=None, scans: str | Path | None = None, shapenet: str | Path | None = None) -> dict:
     """``method``: ``scan2cad`` (the pipeline with ``predictor``, or true correspondences
     without one) or ``fpfh`` (the paper's FPFH + RANSAC baseline, :mod:`core.fpfh_baseline`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    data = Dataset(data_dir)
+    data = Dataset(data_dir, scans=scans, shapenet=shapenet)
     out = Path(out)
     settings = settings or PipelineSettings()
     if split:
-        path = data.root / "splits" / f"{split}.txt"
+        # A split's name (DATA/splits/NAME.txt) or a list file of its own (ScanNet's scannetv2_val.txt).
+        path = Path(split) if Path(split).suffix == ".txt" else data.root / "splits" / f"{split}.txt"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no split list")
-        ids = path.read_text().split()
+        annotated = data.annotations()
+        ids = [i for i in path.read_text().split() if i in annotated]
     else:
         ids = list(data.annotations())
     ids = ids[:scenes] if scenes else ids
@@ -202,7 +204,9 @@ def acceptance_sweep(all_errors: list[ScanErrors], scores: dict[str, list[dict]]
     values = np.concatenate([[s.get(name, 0.0) for s in scores[e.id_scan]] for e in all_errors] or [[]])
     n_gt = sum(len(e.gt_catids) for e in all_errors)
     out = []
-    for threshold in np.unique(np.quantile(values, np.linspace(0, 1, quantiles))) if len(values) else []:
+    # Quantiles taken among the observed values, so each threshold is a score a model really has.
+    levels = np.unique(np.quantile(values, np.linspace(0, 1, quantiles), method="lower")) if len(values) else []
+    for threshold in levels:
         placed = correct = 0
         for errors in all_errors:
             keep = np.array([s.get(name, 0.0) >= threshold for s in scores[errors.id_scan]], dtype=bool)
@@ -239,7 +243,7 @@ def _markdown(report: dict, evaluation) -> str:
     lines += ["Placed models against a stricter acceptance threshold on their support (the pairs whose "
               "heatmap they hit); precision counts every placed model, recall every annotated object:", "",
               "| min support | placed | correct | precision | recall |", "|---|---|---|---|---|"]
-    lines += [f"| {r['threshold']:.0f} | {r['placed']} | {r['correct']} | {100 * r['precision']:.1f} % | "
+    lines += [f"| {r['threshold']:g} | {r['placed']} | {r['correct']} | {100 * r['precision']:.1f} % | "
               f"{100 * r['recall']:.1f} % |" for r in report["acceptance_sweep"]["support"]]
     lines.append("")
     return "\n".join(lines)

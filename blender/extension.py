@@ -15,7 +15,7 @@ import tomllib
 import zipfile
 from pathlib import Path
 
-PACKAGES = ("core", "model", "operators", "panels", "blender", "synth", "bench")
+PACKAGES = ("core", "model", "operators", "panels", "blender", "synth", "bench", "convert")
 TOP_FILES = ("__init__.py", "__main__.py", "cli.py", "batch.py", "blender_manifest.toml", "LICENSE")
 DATA_SUFFIXES = (".py", ".pt", ".json")
 

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from .categories import category_name
 from .fileio import atomic_output
 from .geometry import Z_UP_TO_Y_UP, z_up_to_y_up

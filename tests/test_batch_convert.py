@@ -64,6 +64,11 @@ def _summary(out):
 
 
 def _same(a, b):
+    # The network saw the same scan the same way (its compatibility scores set the Otsu threshold) ...
+    for key in ("keypoints", "pairs_kept", "candidates"):
+        assert a.info[key] == b.info[key], key
+    assert a.info["compatibility_threshold"] == pytest.approx(b.info["compatibility_threshold"], abs=1e-5)
+    # ... and placed the same models at the same poses.
     assert [x.key for x in a.alignments] == [x.key for x in b.alignments]
     for x, y in zip(a.alignments, b.alignments):
         assert np.allclose(x.pose.matrix(), y.pose.matrix(), atol=1e-4)
