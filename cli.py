@@ -355,6 +355,15 @@ def _build_platform_extension(args, root: Path, platform: str, requirements: lis
     print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MB, {len(wheels)} wheels)")
 
 
+def _cad_set_arguments(p: argparse.ArgumentParser) -> None:
+    """The CAD set's three sources, as :func:`_cad_set` reads them."""
+    p.add_argument("--cad-dir", help="ShapeNet-layout folder (<catid>/<id>/models/model_normalized.obj): all its models")
+    p.add_argument("--cads", nargs="+", help="CAD files chosen by hand (category = folder name unless ShapeNet layout)")
+    p.add_argument("--pool", type=int, help="a random pool of N models from --library (the unconstrained setting)")
+    p.add_argument("--library", help="ShapeNet-layout library for --pool")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+
+
 def _method_arguments(p: argparse.ArgumentParser, name: str) -> None:
     if name == "--method":
         p.add_argument("--method", default="scan2cad", choices=["scan2cad", "fpfh"],
@@ -474,11 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "solve 9-DoF poses and prune them against the scan's observed space. The CAD set is a "
                                    "ShapeNet-layout folder, files chosen by hand, or a random pool from a library.")
     p.add_argument("--scan", required=True, help="scan mesh (.ply/.obj/.glb, metres, +Z up) or release volume (.vox)")
-    p.add_argument("--cad-dir", help="ShapeNet-layout folder (<catid>/<id>/models/model_normalized.obj): all its models")
-    p.add_argument("--cads", nargs="+", help="CAD files chosen by hand (category = folder name unless ShapeNet layout)")
-    p.add_argument("--pool", type=int, help="a random pool of N models from --library (the unconstrained setting)")
-    p.add_argument("--library", help="ShapeNet-layout library for --pool")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+    _cad_set_arguments(p)
     p.add_argument("--out", required=True, help="result JSON (poses, scores, timings)")
     p.add_argument("--csv", help="also write the alignments as a Scan2CAD benchmark CSV")
     p.add_argument("--glb", help="also write the clean scene as .glb (needs the bpy module)")
@@ -523,11 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "recorded and the rest go on. With --ray the scans run as Ray actors (the network "
                                    "loaded once per worker, the CAD distance fields shared through the object store).")
     p.add_argument("--scans", required=True, help="folder of scans (.ply/.obj/.glb/.vox) or a file listing them")
-    p.add_argument("--cad-dir", help="ShapeNet-layout folder: all its models")
-    p.add_argument("--cads", nargs="+", help="CAD files chosen by hand")
-    p.add_argument("--pool", type=int, help="a random pool of N models from --library")
-    p.add_argument("--library", help="ShapeNet-layout library for --pool")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+    _cad_set_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--ray", metavar="local|auto|ADDRESS",
                    help="run on Ray: local (a Ray instance on this machine), auto (this machine's cluster), or a "

@@ -25,7 +25,6 @@ system's libusb-1.0); nothing else in the project needs it.
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +35,7 @@ from .categories import benchmark_class
 from .geometry import Pose, matrix_to_quat
 from .keypoints import HarrisSettings, harris_keypoints
 from .meshes import load_cad_mesh
-from .pipeline import CadModel, Cancelled, prepare_scan
+from .pipeline import CadModel, StageClock, prepare_scan
 from .results import Alignment, AlignmentResult
 from .scan_sdf import ScanSDF
 
@@ -282,17 +281,8 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
     settings = settings or FpfhSettings()
     if not cads:
         raise ValueError("no CAD models to align: give at least one")
-    seconds: dict[str, float] = {}
-    clock = [time.perf_counter()]
-
-    def done(stage: str) -> None:
-        now = time.perf_counter()
-        seconds[stage] = now - clock[0]
-        clock[0] = now
-        if progress:
-            progress(stage, (STAGES.index(stage) + 1) / len(STAGES))
-        if cancel and cancel():
-            raise Cancelled(f"cancelled after {stage}")
+    done = StageClock(STAGES, progress, cancel)
+    seconds = done.seconds
 
     scan, scan_path = prepare_scan(scan, units)
     done("voxelize")

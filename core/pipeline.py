@@ -79,6 +79,26 @@ class PipelineSettings:
     scan_units: str = "m"            # unit of a scan mesh's numbers: m, cm or mm
 
 
+class StageClock:
+    """Called as each stage of a run ends: keeps its seconds, reports progress as the share of
+    ``stages`` done, and raises :class:`Cancelled` when ``cancel()`` says stop."""
+
+    def __init__(self, stages: tuple[str, ...], progress: Callable[[str, float], None] | None = None,
+                 cancel: Callable[[], bool] | None = None):
+        self.stages, self.progress, self.cancel = stages, progress, cancel
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = now - self._last
+        self._last = now
+        if self.progress:
+            self.progress(stage, (self.stages.index(stage) + 1) / len(self.stages))
+        if self.cancel and self.cancel():
+            raise Cancelled(f"cancelled after {stage}")
+
+
 def prepare_scan(scan: ScanSDF | str | Path, units: str = "m") -> tuple[ScanSDF, str]:
     """The scan as an SDF (voxelising a mesh, reading a ``.vox``) and its path; an error for a
     scan with no observed surface."""
@@ -102,17 +122,8 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     give the same result (every stage is deterministic)."""
     if not cads:
         raise ValueError("no CAD models to align: give at least one")
-    seconds: dict[str, float] = {}
-    clock = [time.perf_counter()]
-
-    def done(stage: str) -> None:
-        now = time.perf_counter()
-        seconds[stage] = now - clock[0]
-        clock[0] = now
-        if progress:
-            progress(stage, (STAGES.index(stage) + 1) / len(STAGES))
-        if cancel and cancel():
-            raise Cancelled(f"cancelled after {stage}")
+    done = StageClock(STAGES, progress, cancel)
+    seconds = done.seconds
 
     scan, scan_path = prepare_scan(scan, settings.scan_units)
     done("voxelize")
