@@ -25,6 +25,7 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from ..core.categories import category_name
+from ..core.scene_glb import mesh_name, node_name
 from ..core.datasets import Dataset, ShapeNetLibrary
 from ..core.geometry import Pose
 from ..core.meshes import MeshData, cad_box, load_cad_mesh, load_scan_mesh
@@ -180,9 +181,9 @@ def _add_cads(alignments: list[Alignment], cads: dict[str, _LoadedCad], collecti
         cad = cads[a.key]
         category = category_name(a.catid)
         if a.key not in meshes:
-            meshes[a.key] = mesh_from_arrays(f"{category}.{a.id_cad[:8]}", cad.data)
+            meshes[a.key] = mesh_from_arrays(mesh_name(a), cad.data)
             meshes[a.key][PROP_KEY] = a.key
-        obj = bpy.data.objects.new(f"{category}.{i:03d}", meshes[a.key])
+        obj = bpy.data.objects.new(node_name(a, i), meshes[a.key])
         obj.matrix_world = matrix_of(a.pose.matrix())
         obj[PROP_KEY] = a.key
         obj["scan2cad_index"] = i  # position in the result: best first, or annotation order

@@ -19,7 +19,13 @@ from .results import Alignment
 
 
 def node_name(alignment: Alignment, index: int) -> str:
+    """The name of a placed model's node (and Blender object): ``<category>.<index:03d>``."""
     return f"{category_name(alignment.catid)}.{index:03d}"
+
+
+def mesh_name(alignment: Alignment) -> str:
+    """The name of a model's mesh, shared by its instances: ``<category>.<id_cad[:8]>``."""
+    return f"{category_name(alignment.catid)}.{alignment.id_cad[:8]}"
 
 
 def write_alignments_glb(path: str | Path, alignments: list[Alignment]) -> Path:
@@ -44,7 +50,7 @@ def write_alignments_glb(path: str | Path, alignments: list[Alignment]) -> Path:
                   "scan2cad_id_cad": a.id_cad, "scan2cad_sym": a.sym, "scan2cad_center": [float(c) for c in a.center],
                   "scan2cad_bbox": [float(c) for c in a.bbox],
                   **{f"scan2cad_{k}": float(v) for k, v in a.scores.items()}}
-        geom_name = f"{category}.{a.id_cad[:8]}"
+        geom_name = mesh_name(a)
         if geom_name not in scene.geometry:
             scene.add_geometry(meshes[a.key], node_name=node_name(a, i), geom_name=geom_name,
                                transform=z_up_to_y_up(a.pose.matrix()), metadata=extras)

@@ -45,3 +45,23 @@ def prediction(m: AnnotatedModel, scan_annotation: ScanAnnotation, dt=(0, 0, 0),
     gt = Pose.from_matrix(scan_annotation.cad_to_scan(m))
     pose = Pose(gt.t + np.asarray(dt, float), quat_multiply(gt.q, yaw(dyaw)), gt.s * np.asarray(s_factor, float))
     return Alignment(catid or m.catid, id_cad or m.id_cad, pose, m.center, m.bbox, m.sym)
+
+
+def model_on_floor(cad_path, yaw_deg: float, xy, scale=(1.2, 1.2, 1.2), floor=None):
+    """A clean scan mesh of one CAD model stood on a floor rectangle (x0, y0, x1, y1; default
+    a 2.4 m square around it): (MeshData, the model's true Pose)."""
+    from scan2cad.core.geometry import matrix_to_quat
+    from scan2cad.core.meshes import MeshData, load_cad_mesh
+
+    mesh = load_cad_mesh(cad_path)
+    a = np.radians(yaw_deg)
+    y_up_to_z_up = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) @ y_up_to_z_up
+    scale = np.asarray(scale, dtype=np.float64)
+    lifted = (mesh.vertices * scale) @ R.T
+    pose = Pose(np.array([xy[0], xy[1], -lifted[:, 2].min()]), matrix_to_quat(R), scale)
+    x0, y0, x1, y1 = floor or (xy[0] - 1.2, xy[1] - 1.2, xy[0] + 1.2, xy[1] + 1.2)
+    floor = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=np.float64)
+    n = len(mesh.vertices)
+    return MeshData(np.vstack([pose.apply(mesh.vertices), floor]),
+                    np.vstack([mesh.faces, [[n, n + 1, n + 2], [n, n + 2, n + 3]]])), pose

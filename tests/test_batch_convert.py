@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from builders import model_on_floor
 from conftest import DEMO
 from gltf_read import node_matrix, read_glb
 from scan2cad.convert.run import run_batch
@@ -16,7 +17,6 @@ from scan2cad.convert.worker import FAULT_ENV
 from scan2cad.core.cad_sets import cads_from_library
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.geometry import Pose, matrix_to_quat
-from scan2cad.core.meshes import load_cad_mesh
 from scan2cad.core.results import read_result_json
 
 ray = pytest.importorskip("ray")
@@ -28,17 +28,8 @@ def _posed_scan(path, cad_path, yaw_deg, t):
     """A small scan: one CAD model stood on a floor, as a mesh."""
     import trimesh
 
-    mesh = load_cad_mesh(cad_path)
-    a = np.radians(yaw_deg)
-    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) @ Y_UP_TO_Z_UP
-    scale = np.full(3, 1.2)
-    lifted = (mesh.vertices * scale) @ R.T
-    pose = Pose(np.array([*t, -lifted[:, 2].min()]), matrix_to_quat(R), scale)
-    floor = np.array([[t[0] - 1.2, t[1] - 1.2, 0], [t[0] + 1.2, t[1] - 1.2, 0], [t[0] + 1.2, t[1] + 1.2, 0],
-                      [t[0] - 1.2, t[1] + 1.2, 0]])
-    n = len(mesh.vertices)
-    trimesh.Trimesh(np.vstack([pose.apply(mesh.vertices), floor]),
-                    np.vstack([mesh.faces, [[n, n + 1, n + 2], [n, n + 2, n + 3]]]), process=False).export(path)
+    mesh, _ = model_on_floor(cad_path, yaw_deg, t)
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(path)
 
 
 @pytest.fixture(scope="module")

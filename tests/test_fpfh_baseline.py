@@ -6,10 +6,10 @@ import sys
 import numpy as np
 import pytest
 
+from builders import model_on_floor
 from conftest import DEMO
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.fpfh_baseline import (
-    Y_UP_TO_Z_UP,
     FpfhSettings,
     _yaw_fit,
     align_scene_fpfh,
@@ -17,8 +17,7 @@ from scan2cad.core.fpfh_baseline import (
     correspondences,
     ransac,
 )
-from scan2cad.core.geometry import Pose, matrix_to_quat, quat_to_matrix
-from scan2cad.core.meshes import MeshData, load_cad_mesh
+from scan2cad.core.geometry import quat_to_matrix
 from scan2cad.core.pipeline import load_cad_model
 from scan2cad.core.scan_sdf import scan_sdf_from_mesh
 
@@ -77,15 +76,9 @@ def test_fpfh_places_a_sofa_in_a_clean_scan_of_it():
     library = Dataset(DEMO).library()
     sofa = next(e for e in library.entries() if e.catid == "04256520" and e.id_cad.startswith("3eddcf"))
     scale = np.array([1.2, 1.2, 1.2])
-    mesh = load_cad_mesh(sofa.path)
-    R = rz(35) @ Y_UP_TO_Z_UP
-    lifted = (mesh.vertices * scale) @ R.T
-    truth = Pose(np.array([1.5, 0.8, -lifted[:, 2].min()]), matrix_to_quat(R), scale)
-    floor = np.array([[-0.5, -0.8, 0], [3.5, -0.8, 0], [3.5, 2.6, 0], [-0.5, 2.6, 0]], dtype=np.float64)
-    vertices = np.vstack([truth.apply(mesh.vertices), floor])
-    n = len(mesh.vertices)
-    faces = np.vstack([mesh.faces, [[n, n + 1, n + 2], [n, n + 2, n + 3]]])
-    scan = scan_sdf_from_mesh(MeshData(vertices, faces))
+    mesh, truth = model_on_floor(sofa.path, 35, (1.5, 0.8), scale, floor=(-0.5, -0.8, 3.5, 2.6))
+    R = truth.R
+    scan = scan_sdf_from_mesh(mesh)
     cads = [load_cad_model(sofa.path, sofa.catid, sofa.id_cad)]
     stages = []
     result = align_scene_fpfh(scan, cads, FpfhSettings(class_scales={"*": scale.tolist()}), id_scan="one_sofa",
