@@ -104,7 +104,8 @@ def _cmd_train(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = TrainSettings(config=args.config, steps=args.steps, batch=args.batch, lr=args.lr, optimizer=args.optimizer,
-                             seed=args.seed, pretrain_steps=args.pretrain_steps, freeze_pretrained=args.freeze_pretrained,
+                             positives=args.positives, seed=args.seed, pretrain_steps=args.pretrain_steps,
+                             freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes)
     info = train(args.data, args.out, settings, val_samples=args.val)
@@ -453,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="small", choices=["small", "paper"], help="network size (default small)")
     p.add_argument("--steps", type=int, default=3000, help="training steps (default 3000)")
     p.add_argument("--batch", type=int, default=16, help="batch size (default 16)")
+    p.add_argument("--positives", type=int,
+                   help="positive samples in each batch (default: batches drawn uniformly, about a third positive)")
     p.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (default 1e-3)")
     p.add_argument("--optimizer", default="adamw", choices=["adamw", "sgd"],
                    help="adamw (default) or sgd (the paper's, momentum 0.9)")

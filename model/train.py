@@ -44,6 +44,7 @@ class TrainSettings:
     seed: int = 0
     pretrain_steps: int = 300
     freeze_pretrained: bool = False
+    positives: int | None = None  # positive samples a batch; None draws batches uniformly
     symmetry: bool = True         # ablation: False trains on targets without symmetric copies
     compat: bool = True
     scale: bool = True
@@ -53,23 +54,65 @@ class TrainSettings:
     max_minutes: float | None = None
 
 
-def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0):
-    """Endless batches drawn from all samples at once (each epoch its own seeded permutation),
-    as torch tensors, starting at batch ``start_step`` of that sequence (for resuming)."""
-    per_epoch = len(store) // batch
-    step = start_step
+def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
+             positives: int | None = None):
+    """Endless batches as torch tensors, starting at batch ``start_step`` of the sequence (for
+    resuming). Without ``positives`` every batch is drawn from all samples at once (each epoch
+    its own seeded permutation); with it, each batch holds that many positive samples and fills
+    the rest with negatives (see :func:`_balanced_plan`)."""
+    plan = (_balanced_plan(store.label, batch, positives, seed, start_step) if positives
+            else _uniform_plan(len(store), batch, seed, start_step))
+    for indices, turns in plan:
+        items = []
+        for i, turn in zip(indices, turns):
+            s = store.sample(int(i), symmetric=symmetry)
+            scan = np.rot90(s["scan"], k=int(turn), axes=(0, 1)) if rotate else s["scan"]
+            items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
+        yield stack_samples(items)
+
+
+def _uniform_plan(n: int, batch: int, seed: int, step: int):
+    """(sample indices, quarter turns) of each batch: seeded epochs over all samples."""
+    per_epoch = n // batch
     while True:
         epoch, within = divmod(step, per_epoch)
-        order = np.random.default_rng([seed, epoch]).permutation(len(store))
-        turns = np.random.default_rng([seed, epoch, 1]).integers(4, size=len(store))
+        order = np.random.default_rng([seed, epoch]).permutation(n)
+        turns = np.random.default_rng([seed, epoch, 1]).integers(4, size=n)
         for b in range(within, per_epoch):
-            items = []
-            for i in order[b * batch:(b + 1) * batch]:
-                s = store.sample(int(i), symmetric=symmetry)
-                scan = np.rot90(s["scan"], k=int(turns[i]), axes=(0, 1)) if rotate else s["scan"]
-                items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
-            yield stack_samples(items)
+            indices = order[b * batch:(b + 1) * batch]
+            yield indices, turns[indices]
             step += 1
+
+
+def _balanced_plan(labels: np.ndarray, batch: int, positives: int, seed: int, step: int):
+    """(sample indices, quarter turns) of each batch with ``positives`` positive samples, each
+    epoch one seeded pass over the positives; the negatives come from their own seeded passes.
+
+    Why: only positives train the heatmap, the weakest output, and a uniform draw gives a third
+    of a batch to them (two thirds of the samples are negatives, as in the paper's data)."""
+    pos, neg = np.flatnonzero(labels > 0), np.flatnonzero(labels <= 0)
+    fill = batch - positives
+    if not 0 < positives <= min(batch, len(pos)) or len(neg) < fill:
+        raise ValueError(f"{positives} positives a batch of {batch}: the samples hold {len(pos)} positives "
+                         f"and {len(neg)} negatives")
+    per_epoch = len(pos) // positives
+    passes: dict[tuple[int, int], np.ndarray] = {}
+
+    def pass_order(kind: int, number: int, members: np.ndarray) -> np.ndarray:
+        if (kind, number) not in passes:
+            if len(passes) > 4:  # only the current pass of each kind and the next are needed
+                passes.clear()
+            passes[kind, number] = members[np.random.default_rng([seed, kind, number]).permutation(len(members))]
+        return passes[kind, number]
+
+    while True:
+        epoch, b = divmod(step, per_epoch)
+        chosen = list(pass_order(0, epoch, pos)[b * positives:(b + 1) * positives])
+        for j in range(step * fill, (step + 1) * fill):
+            number, at = divmod(j, len(neg))
+            chosen.append(pass_order(1, number, neg)[at])
+        yield np.array(chosen), np.random.default_rng([seed, step, 1]).integers(4, size=batch)
+        step += 1
 
 
 def _channels_last(grids: torch.Tensor) -> torch.Tensor:
@@ -196,7 +239,8 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
     store = SampleStore(samples)
     if len(store) < settings.batch:
         raise ValueError(f"{samples}: {len(store)} samples, fewer than one batch of {settings.batch}")
-    stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step))
+    stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
+                                 settings.positives))
     bar = Progress(settings.steps - step, "train") if progress else None
     started = time.perf_counter()
     new_log = not log_path.is_file()

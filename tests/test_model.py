@@ -13,7 +13,7 @@ from scan2cad.model.losses import correspondence_loss
 from scan2cad.model.metrics import CorrespondenceMetrics
 from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, multiply_adds
 from scan2cad.model.samples import SampleStore
-from scan2cad.model.train import TrainSettings, _batches, train
+from scan2cad.model.train import TrainSettings, _balanced_plan, _batches, train
 
 
 @pytest.mark.parametrize("name", ["small", "paper"])
@@ -214,3 +214,19 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())
     assert 0 <= data["heatmap_f1"] <= 1 and 0 <= data["compat_ap"] <= 1 and data["n_samples"] == 40
+
+
+def test_balanced_batches_hold_the_positives_asked_for_and_resume():
+    labels = np.array([1] * 30 + [0] * 70)
+    plan = _balanced_plan(labels, 16, 10, 0, 0)
+    batches = [next(plan) for _ in range(7)]
+    assert [int(labels[i].sum()) for i, _ in batches] == [10] * 7
+    # One epoch (three batches) passes over every positive once; negatives do not repeat
+    # before their own pass is spent.
+    assert sorted(np.concatenate([i[:10] for i, _ in batches[:3]])) == list(range(30))
+    negatives = np.concatenate([i[10:] for i, _ in batches[:11]])
+    assert len(set(negatives)) == len(negatives) and labels[negatives].sum() == 0
+    resumed = next(_balanced_plan(labels, 16, 10, 0, 5))
+    assert np.array_equal(resumed[0], batches[5][0]) and np.array_equal(resumed[1], batches[5][1])
+    with pytest.raises(ValueError, match="31 positives"):
+        next(_balanced_plan(labels, 40, 31, 0, 0))
