@@ -211,18 +211,18 @@ def _fpfh_settings(args):
     from .core.fileio import load_json
 
     settings = FpfhSettings(class_scales=load_json(args.class_scales)["scales"]) if args.class_scales else FpfhSettings()
-    return _with_fpfh_options(settings, args.fpfh)
+    return _with_options(settings, args.fpfh, "--fpfh")
 
 
-def _with_fpfh_options(settings, options: list[str] | None):
-    """``--fpfh NAME=VALUE`` overrides of the baseline's settings (numbers only), for tuning."""
+def _with_options(settings, options: list[str] | None, flag: str):
+    """``FLAG NAME=VALUE`` overrides of a settings object's numbers (``--fpfh``, ``--align``), for tuning."""
     from dataclasses import fields
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
     for option in options or []:
         name, _, value = option.partition("=")
         if name not in numeric or not value:
-            raise ValueError(f"--fpfh {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
+            raise ValueError(f"{flag} {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
         setattr(settings, name, (int if numeric[name] in ("int", int) else float)(value))
     return settings
 
@@ -268,8 +268,8 @@ def _cmd_bench(args) -> int:
         from .core.datasets import Dataset
 
         fpfh = (_fpfh_settings(args) if args.class_scales else
-                _with_fpfh_options(default_fpfh_settings(Dataset(args.data, scans=args.scans, shapenet=args.shapenet)),
-                                   args.fpfh))
+                _with_options(default_fpfh_settings(Dataset(args.data, scans=args.scans, shapenet=args.shapenet)),
+                              args.fpfh, "--fpfh"))
         run_bench(args.data, args.out, method="fpfh", label="FPFH + RANSAC", fpfh_settings=fpfh, **common)
     else:
         from .core.pipeline import PipelineSettings
@@ -305,12 +305,16 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-confidence", type=float, help="place only models of at least this confidence, 0..1 "
                                                         "(default: the pipeline's)")
     p.add_argument("--max-objects", type=int, help="place at most this many models, the best first")
+    p.add_argument("--align", action="append", metavar="NAME=VALUE",
+                   help="override one of the pose optimisation's settings, e.g. scale_prior=10 (repeatable)")
 
 
 def _with_acceptance(settings, args):
+    """The acceptance options and ``--align NAME=VALUE`` applied to pipeline settings."""
     for name in ("min_support", "min_confidence", "max_objects"):
         if getattr(args, name) is not None:
             setattr(settings.prune, name, getattr(args, name))
+    _with_options(settings.align, args.align, "--align")
     return settings
 
 

@@ -38,7 +38,11 @@ class AlignSettings:
     iterations: int = 12                 # LM steps per pyramid level
     headings: int = 4                    # initial headings per restart (turns about the vertical)
     max_restarts: int = 24               # scan points used as restarts per model (best compatibility first)
-    scale_prior: float = 1.0             # lambda, on log scale relative to the predicted scale
+    # lambda, on log scale relative to the predicted scale. At 30 a 20 % change of one axis
+    # costs about one wholly missed correspondence; at 1 noisy heatmaps inflated the scale
+    # (the scan points then fall on the heatmaps' central mass): 69 % of the placed models
+    # were over 50 % off in some axis (docs/BENCHMARKS.md).
+    scale_prior: float = 30.0
     upright: bool = True                 # rotate about the scan's vertical only (gravity-aligned scans)
     damping: float = 1e-2                # initial LM damping (relative to the diagonal)
 

@@ -42,14 +42,19 @@ def test_lm_recovers_a_9dof_pose_from_heatmaps():
     cad = rng.uniform(-0.4, 0.4, (12, 3)) * [1, 0.8, 0.6]
     truth = upright_pose(37, [2.0, 1.0, 0.4], [0.8, 1.1, 0.9])
     scan, heat = posed_pairs(cad, truth, rng)
-    # The predicted scale is 10 % off: the prior pulls towards it, the heatmaps win.
-    m = ModelCorrespondences(scan, heat, np.tile(np.array([0.88, 1.21, 0.99]), (12, 1)), rng.uniform(0.5, 1, 12))
+    # The predicted scale is 10 % off. The default prior mostly keeps it (the network's scale
+    # is steadier than its heatmaps), but the heatmaps pull it towards the truth; under a
+    # weak prior they win.
+    predicted = np.array([0.88, 1.21, 0.99])
+    m = ModelCorrespondences(scan, heat, np.tile(predicted, (12, 1)), rng.uniform(0.5, 1, 12))
     candidates = align_models([m])
     assert len(candidates) == 12 * AlignSettings().headings
     best = min(candidates, key=lambda c: c.energy)
     assert np.linalg.norm(best.pose.t - truth.t) < 0.02
     assert quat_angle_deg(best.pose.q, truth.q) < 2.0
-    assert np.all(np.abs(best.pose.s / truth.s - 1) < 0.05)
+    assert np.all(np.abs(best.pose.s - truth.s) < np.abs(predicted - truth.s))
+    weak = min(align_models([m], AlignSettings(scale_prior=1.0)), key=lambda c: c.energy)
+    assert np.all(np.abs(weak.pose.s / truth.s - 1) < 0.05)
     assert best.support == 12 and best.compatibility == pytest.approx(m.compatibility.mean(), rel=1e-5)
     # Upright: every candidate keeps the CAD's +Y on the scan's +Z.
     for c in candidates:
@@ -237,3 +242,17 @@ def test_bench_writes_the_report_contract(tmp_path):
                             str(out / "predictions"), "--json", str(tmp_path / "e.json")], capture_output=True, text=True)
     assert again.returncode == 0
     assert json.loads((tmp_path / "e.json").read_text())["instance_average"] == report["instance_average"]
+
+
+def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
+    from scan2cad.cli import _with_acceptance, build_parser
+    from scan2cad.core.pipeline import PipelineSettings
+
+    args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
+                                      "--align", "headings=8", "--min-support", "3"])
+    settings = _with_acceptance(PipelineSettings(), args)
+    assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
+    assert PipelineSettings().align.scale_prior == AlignSettings().scale_prior  # the defaults stay untouched
+    proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
+                           "--align", "prior=5"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "--align 'prior=5'" in proc.stderr and "scale_prior" in proc.stderr
