@@ -3,6 +3,7 @@
 - Data: the shards of ``scan2cad samples``, all held in memory and drawn from uniformly
   (each epoch a seeded permutation), with the scan crop turned by a random multiple of 90
   degrees about the vertical axis (an exact grid rotation; targets in CAD space do not change).
+  ``--positives N`` instead fills each batch with N positive samples and the rest negatives.
 - Optimiser: AdamW, learning rate 1e-3 halved at 50 % and 75 % of the steps (a step schedule as
   in the paper). The paper's SGD (momentum 0.9, lr 0.01) is ``--optimizer sgd``; in the few
   thousand steps a CPU session affords, Adam reaches a far lower loss.
