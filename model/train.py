@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import queue
 import threading
@@ -97,21 +98,18 @@ def _balanced_plan(labels: np.ndarray, batch: int, positives: int, seed: int, st
         raise ValueError(f"{positives} positives a batch of {batch}: the samples hold {len(pos)} positives "
                          f"and {len(neg)} negatives")
     per_epoch = len(pos) // positives
-    passes: dict[tuple[int, int], np.ndarray] = {}
+    members = (pos, neg)
 
-    def pass_order(kind: int, number: int, members: np.ndarray) -> np.ndarray:
-        if (kind, number) not in passes:
-            if len(passes) > 4:  # only the current pass of each kind and the next are needed
-                passes.clear()
-            passes[kind, number] = members[np.random.default_rng([seed, kind, number]).permutation(len(members))]
-        return passes[kind, number]
+    @functools.lru_cache(maxsize=4)  # the current pass of each kind and the next
+    def pass_order(kind: int, number: int) -> np.ndarray:
+        return members[kind][np.random.default_rng([seed, kind, number]).permutation(len(members[kind]))]
 
     while True:
         epoch, b = divmod(step, per_epoch)
-        chosen = list(pass_order(0, epoch, pos)[b * positives:(b + 1) * positives])
+        chosen = list(pass_order(0, epoch)[b * positives:(b + 1) * positives])
         for j in range(step * fill, (step + 1) * fill):
             number, at = divmod(j, len(neg))
-            chosen.append(pass_order(1, number, neg)[at])
+            chosen.append(pass_order(1, number)[at])
         yield np.array(chosen), np.random.default_rng([seed, step, 1]).integers(4, size=batch)
         step += 1
 
