@@ -104,7 +104,7 @@ def _cmd_train(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = TrainSettings(config=args.config, steps=args.steps, batch=args.batch, lr=args.lr, optimizer=args.optimizer,
-                             positives=args.positives, seed=args.seed, pretrain_steps=args.pretrain_steps,
+                             positives=args.positives, stretch=args.stretch, seed=args.seed, pretrain_steps=args.pretrain_steps,
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes)
@@ -460,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16, help="batch size (default 16)")
     p.add_argument("--positives", type=int,
                    help="positive samples in each batch (default: batches drawn uniformly, about a third positive)")
+    p.add_argument("--stretch", type=float, default=0.0,
+                   help="augmentation: stretch half the samples' CAD models per axis by up to 1 + STRETCH "
+                        "(e.g. 0.25; default 0, none)")
     p.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (default 1e-3)")
     p.add_argument("--optimizer", default="adamw", choices=["adamw", "sgd"],
                    help="adamw (default) or sgd (the paper's, momentum 0.9)")

@@ -88,6 +88,45 @@ def heatmap_target(point_cad: np.ndarray, sym: str, centre_cad: np.ndarray, sigm
     return heat
 
 
+# Where a stretched model must stay: the DF grid's box [-0.5, 0.5]^3 in voxel coordinates.
+_BOX_LOW, _BOX_HIGH = 0.5, DF_DIM - 1.5
+
+
+def draw_stretch(rng: np.random.Generator, limit: float, centre_cad: np.ndarray, surface_low: np.ndarray,
+                 surface_high: np.ndarray, sym: str) -> np.ndarray:
+    """Per-axis stretch factors for a CAD model, log-uniform in [1 / (1 + limit), 1 + limit],
+    capped so the stretched surface stays in the DF box, with x and z equal for models whose
+    symmetry turns by less than 180 degrees (a stretch along one would break it).
+    ``surface_low`` / ``surface_high``: the model's surface extent in DF voxel coordinates."""
+    factors = np.exp(rng.uniform(-np.log1p(limit), np.log1p(limit), 3))
+    c = cad_to_df_grid(np.asarray(centre_cad)[None])[0]
+    room = np.minimum((_BOX_HIGH - c) / np.maximum(surface_high - c, 1e-6),
+                      (c - _BOX_LOW) / np.maximum(c - surface_low, 1e-6))
+    factors = np.minimum(factors, np.maximum(room, 1.0))
+    if symmetry_order(sym) > 2:
+        factors[0] = factors[2] = min(factors[0], factors[2])
+    return factors
+
+
+def stretch_cad(df: np.ndarray, kp_cad: np.ndarray, scale: np.ndarray, centre_cad: np.ndarray,
+                factors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sample as it would be for the CAD model stretched by ``factors`` about its box centre:
+    (its 32^3 DF, the corresponding CAD point, the scale that puts it where the original was).
+
+    The scan is unchanged, since the stretched model, scaled by ``scale / factors``, is the same
+    object in the room. Training on such copies shows the network more shapes than the library
+    has: unseen CAD models differ from seen ones largely in proportions. The DF is resampled and
+    its distances multiplied by the factors' geometric mean: exact on the surface, approximate
+    away from it."""
+    from scipy.ndimage import affine_transform
+
+    c = cad_to_df_grid(np.asarray(centre_cad)[None])[0]
+    inverse = 1.0 / np.asarray(factors, dtype=np.float64)
+    resampled = affine_transform(df, inverse, offset=c - inverse * c, order=1, mode="nearest")
+    stretched = (resampled * np.prod(factors) ** (1 / 3)).astype(np.float32)
+    return stretched, centre_cad + factors * (kp_cad - centre_cad), (scale / factors).astype(np.float32)
+
+
 def quantise(crop: np.ndarray, truncation: float) -> np.ndarray:
     return np.round(np.clip(crop / truncation, -1, 1) * QUANT).astype(np.int8)
 
@@ -295,19 +334,30 @@ class SampleStore:
             start += n
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
+        self._extents: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.label)
 
-    def sample(self, i: int, symmetric: bool = True) -> dict:
-        """Sample ``i`` as float arrays, like :func:`iterate_samples` yields them."""
+    def surface_extent(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) DF voxel coordinates of CAD model ``c``'s surface (voxels within one of it)."""
+        if c not in self._extents:
+            near = np.argwhere(self.dfs[c] < 1.0)
+            self._extents[c] = (near.min(0), near.max(0)) if len(near) else (np.full(3, 15.5), np.full(3, 15.5))
+        return self._extents[c]
+
+    def sample(self, i: int, symmetric: bool = True, stretch: np.ndarray | None = None) -> dict:
+        """Sample ``i`` as float arrays, like :func:`iterate_samples` yields them; with ``stretch``
+        (per-axis factors), for its CAD model stretched by them (:func:`stretch_cad`)."""
         c, label = int(self.cad[i]), int(self.label[i])
         sym = self.syms[c] if symmetric else "__SYM_NONE"
-        heat = (heatmap_target(self.kp_cad[i].astype(np.float64), sym, self.centres[c]) if label
+        df, kp_cad, scale = self.dfs[c], self.kp_cad[i].astype(np.float64), np.nan_to_num(self.scale[i])
+        if stretch is not None:
+            df, kp_cad, scale = stretch_cad(df, kp_cad, scale, self.centres[c], stretch)
+        heat = (heatmap_target(kp_cad, sym, self.centres[c]) if label
                 else np.zeros((DF_DIM,) * 3, dtype=np.float32))
-        return {"scan": dequantise(self.crops[i], float(self.truncation[i])), "cad": self.dfs[c], "heatmap": heat,
-                "scale": np.nan_to_num(self.scale[i]), "label": label, "kind": int(self.kind[i]),
-                "cad_key": self.keys[c]}
+        return {"scan": dequantise(self.crops[i], float(self.truncation[i])), "cad": df, "heatmap": heat,
+                "scale": scale, "label": label, "kind": int(self.kind[i]), "cad_key": self.keys[c]}
 
 
 def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,

@@ -4,6 +4,8 @@
   (each epoch a seeded permutation), with the scan crop turned by a random multiple of 90
   degrees about the vertical axis (an exact grid rotation; targets in CAD space do not change).
   ``--positives N`` instead fills each batch with N positive samples and the rest negatives.
+  ``--stretch R`` gives half the samples a CAD model stretched per axis by up to 1 + R (the scan
+  unchanged, the target point and scale moved with the stretch), for more shapes than the library has.
 - Optimiser: AdamW, learning rate 1e-3 halved at 50 % and 75 % of the steps (a step schedule as
   in the paper). The paper's SGD (momentum 0.9, lr 0.01) is ``--optimizer sgd``; in the few
   thousand steps a CPU session affords, Adam reaches a far lower loss.
@@ -32,7 +34,7 @@ from ..core.progress import Progress
 from .losses import LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
 from .network import CONFIGS, CadDecoder, CorrespondenceNet
-from .samples import SampleStore, iterate_samples
+from .samples import SampleStore, draw_stretch, iterate_samples
 from .weights import save_weights
 
 
@@ -47,6 +49,7 @@ class TrainSettings:
     pretrain_steps: int = 300
     freeze_pretrained: bool = False
     positives: int | None = None  # positive samples a batch; None draws batches uniformly
+    stretch: float = 0.0          # CAD models stretched per axis by up to 1 + stretch (half the samples)
     symmetry: bool = True         # ablation: False trains on targets without symmetric copies
     compat: bool = True
     scale: bool = True
@@ -57,17 +60,24 @@ class TrainSettings:
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
-             positives: int | None = None):
+             positives: int | None = None, stretch: float = 0.0):
     """Endless batches as torch tensors, starting at batch ``start_step`` of the sequence (for
     resuming). Without ``positives`` every batch is drawn from all samples at once (each epoch
     its own seeded permutation); with it, each batch holds that many positive samples and fills
-    the rest with negatives (see :func:`_balanced_plan`)."""
+    the rest with negatives (see :func:`_balanced_plan`). With ``stretch``, each sample's CAD
+    model is stretched with probability one half (negatives too, so a resampled field is no
+    hint of a match)."""
     plan = (_balanced_plan(store.label, batch, positives, seed, start_step) if positives
             else _uniform_plan(len(store), batch, seed, start_step))
-    for indices, turns in plan:
+    for step, (indices, turns) in enumerate(plan, start=start_step):
+        rng = np.random.default_rng([seed, step, 2])
         items = []
         for i, turn in zip(indices, turns):
-            s = store.sample(int(i), symmetric=symmetry)
+            factors = None
+            if stretch and rng.random() < 0.5:
+                c = int(store.cad[i])
+                factors = draw_stretch(rng, stretch, store.centres[c], *store.surface_extent(c), store.syms[c])
+            s = store.sample(int(i), symmetric=symmetry, stretch=factors)
             scan = np.rot90(s["scan"], k=int(turn), axes=(0, 1)) if rotate else s["scan"]
             items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
         yield stack_samples(items)
@@ -214,7 +224,9 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
 
     if checkpoint.is_file():
         state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        if state["settings"] != json.loads(json.dumps(asdict(settings))):
+        # A run from before a setting existed ran with its default.
+        made_with = {**json.loads(json.dumps(asdict(TrainSettings()))), **state["settings"]}
+        if made_with != json.loads(json.dumps(asdict(settings))):
             raise ValueError(f"{checkpoint} was made with other settings; use another --out or the same settings")
         net.load_state_dict(state["model"])
         step, elapsed_before = int(state["step"]), float(state["elapsed"])
@@ -239,7 +251,7 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
     if len(store) < settings.batch:
         raise ValueError(f"{samples}: {len(store)} samples, fewer than one batch of {settings.batch}")
     stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
-                                 settings.positives))
+                                 settings.positives, settings.stretch))
     bar = Progress(settings.steps - step, "train") if progress else None
     started = time.perf_counter()
     new_log = not log_path.is_file()

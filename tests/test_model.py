@@ -12,7 +12,7 @@ from scan2cad.model.inference import Predictor, otsu_threshold
 from scan2cad.model.losses import correspondence_loss
 from scan2cad.model.metrics import CorrespondenceMetrics
 from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, multiply_adds
-from scan2cad.model.samples import SampleStore
+from scan2cad.model.samples import SampleStore, draw_stretch, stretch_cad
 from scan2cad.model.train import TrainSettings, _balanced_plan, _batches, train
 
 
@@ -230,3 +230,52 @@ def test_balanced_batches_hold_the_positives_asked_for_and_resume():
     assert np.array_equal(resumed[0], batches[5][0]) and np.array_equal(resumed[1], batches[5][1])
     with pytest.raises(ValueError, match="31 positives"):
         next(_balanced_plan(labels, 40, 31, 0, 0))
+
+
+def test_a_stretched_cad_model_is_the_same_object_in_the_scan(tiny_samples):
+    from scipy.ndimage import map_coordinates
+
+    from scan2cad.core.cad_df import cad_to_df_grid
+
+    store = SampleStore(tiny_samples / "samples")
+    i = int(np.flatnonzero(store.label > 0)[0])
+    c = int(store.cad[i])
+    centre, kp, scale = store.centres[c], store.kp_cad[i].astype(np.float64), store.scale[i]
+    factors = np.array([1.25, 0.8, 1.1])
+    df, kp2, scale2 = stretch_cad(store.dfs[c], kp, scale, centre, factors)
+    # Placed with its new scale, the stretched model's corresponding point is where the original's was.
+    assert np.allclose(scale2 * (kp2 - centre), scale * (kp - centre), atol=1e-5)
+    # Its surface is the original surface stretched: stretched surface voxels map back onto it.
+    g = cad_to_df_grid(centre[None])[0]
+    surface = np.argwhere(df < 0.5)
+    back = g + (surface - g) / factors
+    assert len(surface) > 50 and np.median(map_coordinates(store.dfs[c], back.T, order=1)) < 0.6
+    assert np.allclose(np.sort(df.ravel())[:1], 0, atol=0.6)
+
+    # Drawn factors keep the surface in the DF box and x = z for rotation-symmetric models.
+    low, high = store.surface_extent(c)
+    rng = np.random.default_rng(0)
+    for sym in ("__SYM_NONE", "__SYM_ROTATE_UP_4"):
+        for _ in range(20):
+            f = draw_stretch(rng, 0.4, centre, low, high, sym)
+            assert np.all((f >= 1 / 1.4 - 1e-9) & (f <= 1.4 + 1e-9))
+            for bound in (low, high):
+                moved = g + f * (bound - g)
+                assert np.all(moved >= min(0.5, *bound) - 1e-6) and np.all(moved <= max(30.5, *bound) + 1e-6)
+            assert sym == "__SYM_NONE" or f[0] == f[2]
+
+
+def test_stretch_changes_half_the_cad_fields_only_and_resumes(tiny_samples):
+    store = SampleStore(tiny_samples / "samples")
+    plain = _batches(store, 8, 0, True, True, positives=2)
+    stretched = _batches(store, 8, 0, True, True, positives=2, stretch=0.3)
+    batches = [(next(plain), next(stretched)) for _ in range(6)]
+    changed = []
+    for (scan, cad, heat, scale, label), (scan2, cad2, heat2, scale2, label2) in batches:
+        assert torch.equal(scan, scan2) and torch.equal(label, label2)
+        changed += [not torch.equal(a, b) for a, b in zip(cad, cad2)]
+        for a, b, pos in zip(heat2, heat, label > 0.5):
+            assert (float(a.max()) > 0.5) == bool(pos)  # a positive's target stays on its grid
+    assert 0.25 < np.mean(changed) < 0.75
+    resumed = next(_batches(store, 8, 0, True, True, start_step=4, positives=2, stretch=0.3))
+    assert all(torch.equal(x, y) for x, y in zip(resumed, batches[4][1]))
