@@ -125,6 +125,10 @@ def _cmd_eval_correspondences(args) -> int:
     print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} %, "
           f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %), "
           f"scale error {figures['scale_error_percent']:.1f} %")
+    for name, f in figures["per_class"].items():
+        ap = "-" if f["compat_ap"] is None else f"{f['compat_ap']:.3f}"
+        print(f"  {name:10s} {f['n_samples']:6d} samples ({f['n_positive']:5d} positive): heatmap F1 "
+              f"{100 * f['heatmap_f1']:5.1f} %, compatibility AP {ap}")
     if args.json:
         write_json(args.json, figures, indent=1)
         print(f"wrote {args.json}")

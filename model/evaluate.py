@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.categories import benchmark_class
 from ..core.datasets import Dataset
 from .metrics import CorrespondenceMetrics
 from .samples import SampleSettings, iterate_samples, make_samples
@@ -18,9 +19,15 @@ from .train import stack_samples
 from .weights import load_weights
 
 
-def _add_batch(net, metrics: CorrespondenceMetrics, items) -> None:
+def _add_batch(net, metrics: CorrespondenceMetrics, per_class: dict[str, CorrespondenceMetrics], items,
+               classes: list[str]) -> None:
     scan, cad, heatmap, scale, label = stack_samples(items)
-    metrics.add(net(scan, cad), heatmap, scale, label)
+    out = net(scan, cad)
+    metrics.add(out, heatmap, scale, label)
+    for name in sorted(set(classes)):
+        rows = torch.tensor([i for i, c in enumerate(classes) if c == name])
+        per_class.setdefault(name, CorrespondenceMetrics()).add(
+            {k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
 
 
 def validation_samples(dataset: str | Path, split: str = "val", cache: str | Path | None = None) -> Path:
@@ -36,19 +43,25 @@ def validation_samples(dataset: str | Path, split: str = "val", cache: str | Pat
 @torch.no_grad()
 def evaluate_correspondences(samples: str | Path, weights: str | Path | None = None, limit: int | None = None,
                              batch: int = 32) -> dict:
+    """The figures over all samples, and ``per_class``: the same figures over the samples of each
+    benchmark class's CAD models (its positives against the negatives that pair a scan point
+    with one of its models), which shows the classes the network does not carry to unseen models."""
     net, info = load_weights(weights)
     metrics = CorrespondenceMetrics()
-    items = []
+    per_class: dict[str, CorrespondenceMetrics] = {}
+    items, classes = [], []
     for i, s in enumerate(iterate_samples(samples, shuffle=False)):
         if limit is not None and i >= limit:
             break
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
+        classes.append(benchmark_class(s["cad_key"].split("_")[0]))
         if len(items) == batch:
-            _add_batch(net, metrics, items)
-            items = []
+            _add_batch(net, metrics, per_class, items, classes)
+            items, classes = [], []
     if items:
-        _add_batch(net, metrics, items)
+        _add_batch(net, metrics, per_class, items, classes)
     summary = metrics.summary()
+    summary["per_class"] = {name: m.summary() for name, m in sorted(per_class.items())}
     precision, recall = metrics.precision_recall()
     idx = np.linspace(0, len(precision) - 1, min(50, len(precision))).astype(int)
     summary["pr_curve"] = {"precision": precision[idx].tolist(), "recall": recall[idx].tolist()}

@@ -47,9 +47,10 @@ class CorrespondenceMetrics:
 
     def summary(self) -> dict:
         precision, recall = self.precision_recall()
-        ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision))
-        f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
         labels = np.concatenate(self.labels) > 0.5
+        # Without a positive there is nothing to rank (a class of CAD models no val scene holds).
+        ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if labels.any() else None
+        f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
         scores = np.concatenate(self.scores)
         return {"heatmap_f1": f1, "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
                 "heatmap_recall": self.tp / max(self.tp + self.fn, 1), "compat_ap": ap,

@@ -90,6 +90,9 @@ def test_metrics_on_hand_made_predictions():
     out["compat_logit"] = torch.tensor([-1.0, 2.0, -5.0])  # the positive ranked second of three
     m2.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
     assert m2.summary()["compat_ap"] == pytest.approx(0.5)
+    m3 = CorrespondenceMetrics()  # negatives only: nothing to rank
+    m3.add(out, heat, torch.full((3, 3), 2.0), torch.zeros(3))
+    assert m3.summary()["compat_ap"] is None and m3.summary()["scale_error_percent"] is None
 
 
 def test_otsu_splits_two_groups():
@@ -214,6 +217,14 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())
     assert 0 <= data["heatmap_f1"] <= 1 and 0 <= data["compat_ap"] <= 1 and data["n_samples"] == 40
+    # The same figures per class of CAD model; the classes split the samples between them.
+    per_class = data["per_class"]
+    assert per_class and set(per_class) <= {"bathtub", "bookshelf", "cabinet", "chair", "display", "sofa", "table",
+                                            "trash bin", "other"}
+    assert sum(f["n_samples"] for f in per_class.values()) == 40
+    assert sum(f["n_positive"] for f in per_class.values()) == data["n_positive"]
+    assert all((f["compat_ap"] is None) == (f["n_positive"] == 0) for f in per_class.values())
+    assert any(line.split()[:1] == [name.split()[0]] for line in proc.stdout.splitlines() for name in per_class)
 
 
 def test_balanced_batches_hold_the_positives_asked_for_and_resume():
