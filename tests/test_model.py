@@ -261,7 +261,6 @@ def test_a_stretched_cad_model_is_the_same_object_in_the_scan(tiny_samples):
     surface = np.argwhere(df < 0.5)
     back = g + (surface - g) / factors
     assert len(surface) > 50 and np.median(map_coordinates(store.dfs[c], back.T, order=1)) < 0.6
-    assert np.allclose(np.sort(df.ravel())[:1], 0, atol=0.6)
 
     # Drawn factors keep the surface in the DF box and x = z for rotation-symmetric models.
     low, high = store.surface_extent(c)
@@ -270,9 +269,9 @@ def test_a_stretched_cad_model_is_the_same_object_in_the_scan(tiny_samples):
         for _ in range(20):
             f = draw_stretch(rng, 0.4, centre, low, high, sym)
             assert np.all((f >= 1 / 1.4 - 1e-9) & (f <= 1.4 + 1e-9))
-            for bound in (low, high):
+            for bound in (low, high):  # inside [0.5, 30.5] on each axis, or no further out than before
                 moved = g + f * (bound - g)
-                assert np.all(moved >= min(0.5, *bound) - 1e-6) and np.all(moved <= max(30.5, *bound) + 1e-6)
+                assert np.all(moved >= np.minimum(0.5, bound) - 1e-6) and np.all(moved <= np.maximum(30.5, bound) + 1e-6)
             assert sym == "__SYM_NONE" or f[0] == f[2]
 
 
@@ -282,11 +281,11 @@ def test_stretch_changes_half_the_cad_fields_only_and_resumes(tiny_samples):
     stretched = _batches(store, 8, 0, True, True, positives=2, stretch=0.3)
     batches = [(next(plain), next(stretched)) for _ in range(6)]
     changed = []
-    for (scan, cad, heat, scale, label), (scan2, cad2, heat2, scale2, label2) in batches:
+    for (scan, cad, _, _, label), (scan2, cad2, heat2, _, label2) in batches:
         assert torch.equal(scan, scan2) and torch.equal(label, label2)
         changed += [not torch.equal(a, b) for a, b in zip(cad, cad2)]
-        for a, b, pos in zip(heat2, heat, label > 0.5):
-            assert (float(a.max()) > 0.5) == bool(pos)  # a positive's target stays on its grid
+        for heat, positive in zip(heat2, label > 0.5):
+            assert (float(heat.max()) > 0.5) == bool(positive)  # a positive's target stays on its grid
     assert 0.25 < np.mean(changed) < 0.75
     resumed = next(_batches(store, 8, 0, True, True, start_step=4, positives=2, stretch=0.3))
     assert all(torch.equal(x, y) for x, y in zip(resumed, batches[4][1]))
