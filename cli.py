@@ -219,7 +219,7 @@ def _fpfh_settings(args):
 
 
 def _with_options(settings, options: list[str] | None, flag: str):
-    """``FLAG NAME=VALUE`` overrides of a settings object's numbers (``--fpfh``, ``--align``), for tuning."""
+    """``FLAG NAME=VALUE`` overrides of a settings object's numbers (``--fpfh``, ``--align``, ``--refine``), for tuning."""
     from dataclasses import fields
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
@@ -311,6 +311,9 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-objects", type=int, help="place at most this many models, the best first")
     p.add_argument("--align", action="append", metavar="NAME=VALUE",
                    help="override one of the pose optimisation's settings, e.g. scale_prior=10 (repeatable)")
+    p.add_argument("--refine", action="append", metavar="NAME=VALUE",
+                   help="override one of the refinement's settings on the scan, e.g. iterations=0 to leave "
+                        "the heatmap poses as they are (repeatable)")
 
 
 def _with_acceptance(settings, args):
@@ -319,6 +322,7 @@ def _with_acceptance(settings, args):
         if getattr(args, name) is not None:
             setattr(settings.prune, name, getattr(args, name))
     _with_options(settings.align, args.align, "--align")
+    _with_options(settings.refine, args.refine, "--refine")
     return settings
 
 

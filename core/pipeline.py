@@ -3,7 +3,8 @@
 Stages (each its own module, timed here): scan SDF (voxelisation) -> Harris keypoints ->
 correspondences (the predictor: compatibility of every keypoint with every model, Otsu
 filter, heatmaps and scales of the kept pairs) -> 9-DoF alignment (LM on heatmap pyramids,
-all restarts at once) -> pruning (observed space, ranking, 0.3 m suppression).
+all restarts at once) -> refinement (LM on the scan's SDF, all candidates at once) ->
+pruning (observed space, ranking by surface fit, 0.3 m suppression).
 
 The predictor is an argument (``core`` never imports ``model``): anything with
 ``predict(scan, keypoints, cad_dfs, min_compatibility=..., max_pairs=...)`` returning an
@@ -26,10 +27,11 @@ from .geometry import SYM_NONE
 from .keypoints import HarrisSettings, harris_keypoints
 from .meshes import cad_box, load_cad_mesh
 from .pruning import PruneSettings, cad_surface_points, prune
+from .refinement import RefineSettings, refine_on_scan
 from .results import Alignment, AlignmentResult
 from .scan_sdf import ScanSDF, load_scan_sdf
 
-STAGES = ("voxelize", "keypoints", "correspondences", "alignment", "pruning")
+STAGES = ("voxelize", "keypoints", "correspondences", "alignment", "refinement", "pruning")
 
 
 class CorrespondencePredictor(Protocol):
@@ -73,6 +75,7 @@ def load_cad_model(path: str | Path, catid: str, id_cad: str, sym: str = SYM_NON
 class PipelineSettings:
     keypoints: HarrisSettings = field(default_factory=HarrisSettings)
     align: AlignSettings = field(default_factory=AlignSettings)
+    refine: RefineSettings = field(default_factory=RefineSettings)
     prune: PruneSettings = field(default_factory=PruneSettings)
     min_compatibility: float = 0.5   # pairs below it are never kept, whatever Otsu says
     max_pairs: int | None = 4000     # decoded pairs at most (the best by compatibility)
@@ -147,15 +150,21 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     done("alignment")
 
     surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
-    kept, fits = prune(scan, [c.pose.matrix() for c in candidates], [c.model for c in candidates], surfaces,
-                       [c.center for c in cads], settings.prune, caps=[c.max_count for c in cads],
+    models = [c.model for c in candidates]
+    poses = refine_on_scan(scan, [c.pose for c in candidates], models, surfaces, settings.refine)
+    done("refinement")
+
+    kept, fits = prune(scan, [p.matrix() for p in poses], models, surfaces, [(c.center, c.bbox) for c in cads],
+                       [c.df for c in cads], settings.prune, caps=[c.max_count for c in cads],
                        supports=[c.support for c in candidates])
     alignments = []
     for i in kept:
         c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]
         scores = {"confidence": fit.confidence, "observed_share": fit.observed_share, "misfit": fit.misfit,
-                  "compatibility": c.compatibility, "energy": c.energy, "support": float(c.support)}
-        alignments.append(Alignment(cad.catid, cad.id_cad, c.pose, cad.center, cad.bbox, cad.sym, scores, cad.path))
+                  "surface_fit": fit.surface_fit, "inlier_share": fit.inlier_share,
+                  "explained_share": fit.explained_share, "compatibility": c.compatibility, "energy": c.energy,
+                  "support": float(c.support)}
+        alignments.append(Alignment(cad.catid, cad.id_cad, poses[i], cad.center, cad.bbox, cad.sym, scores, cad.path))
     done("pruning")
 
     info = {"seconds": seconds, "keypoints": int(len(keypoints)), "pairs_kept": int(len(pairs)),

@@ -10,18 +10,26 @@ the scan's SDF grid:
   floating in observed free space scores up to the truncation squared. The confidence is
   1 - sqrt(misfit) / truncation, in [0, 1].
 Candidates of all models are then ranked, and a candidate whose box centre is within
-``suppression_radius`` (0.3 m) of a higher-ranked one is dropped. The paper ranks by
-confidence alone; here the rank is confidence times the candidate's support (how many of
-its model's correspondences it explains), which ranks right more often when several
-candidates fit the scan's geometry equally well (docs/BENCHMARKS.md has the comparison).
+``suppression_radius`` (0.3 m) of a higher-ranked one is dropped.
+
+The paper ranks by confidence alone. Here the rank is a two-sided surface fit, as a
+registration's fitness is: the share of the CAD surface that lies on the observed scan
+surface (within 1.5 voxels), times the share of the observed scan surface inside the
+candidate's box that the CAD surface explains (within 1.5 voxels of it). The first alone
+prefers a small model tucked into a big object's surface, the second alone a big model
+swallowing its neighbours; the product prefers the model that is the object. On the
+tuning rooms (docs/BENCHMARKS.md) it placed 39 of 90 objects right where confidence
+times support, the rank before it, placed 28.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import map_coordinates
+from scipy.spatial import cKDTree
 
-from .cad_df import df_centres
+from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
 from .geometry import transform_points
 from .scan_sdf import ScanSDF
 
@@ -31,6 +39,7 @@ class PruneSettings:
     min_observed: float = 0.3          # share of the CAD surface that must land in seen space
     suppression_radius: float = 0.3    # metres between box centres of kept alignments
     surface_level: float = 1.0         # CAD DF voxels (voxel units) counted as its surface
+    fit_distance: float = 1.5          # scan voxels: a surface point this close to the other surface fits
     min_confidence: float = 0.0        # candidates below it are dropped
     min_support: int = 0               # candidates explaining fewer correspondences are dropped
     max_objects: int | None = None     # keep at most this many (best first)
@@ -39,8 +48,15 @@ class PruneSettings:
 @dataclass
 class Fit:
     observed_share: float
-    misfit: float          # m^2
-    confidence: float      # 1 - sqrt(misfit) / truncation
+    misfit: float            # m^2
+    confidence: float        # 1 - sqrt(misfit) / truncation
+    inlier_share: float = 0.0      # of the CAD surface, on the observed scan surface
+    explained_share: float = 0.0   # of the observed scan surface in the box, on the CAD surface
+
+    @property
+    def surface_fit(self) -> float:
+        """The rank of the candidate: both shares at once, in [0, 1]."""
+        return self.inlier_share * self.explained_share
 
 
 def cad_surface_points(df: np.ndarray, level: float = 1.0) -> np.ndarray:
@@ -48,14 +64,47 @@ def cad_surface_points(df: np.ndarray, level: float = 1.0) -> np.ndarray:
     return df_centres()[np.asarray(df).reshape(-1) < level]
 
 
-def fit_in_scan(scan: ScanSDF, surface_cad: np.ndarray, pose_matrix: np.ndarray) -> Fit:
-    """How the CAD surface points, posed by ``pose_matrix`` (CAD -> scan), agree with the scan."""
+def fit_in_scan(scan: ScanSDF, surface_cad: np.ndarray, pose_matrix: np.ndarray,
+                fit_distance: float = 1.5) -> Fit:
+    """How the CAD surface points, posed by ``pose_matrix`` (CAD -> scan), agree with the scan
+    (the inlier share counts points within ``fit_distance`` voxels of the scan surface)."""
     if len(surface_cad) == 0:
         return Fit(0.0, float(scan.truncation ** 2), 0.0)
     values, known = scan.sample(transform_points(pose_matrix, surface_cad))
     seen = known & (values > -scan.truncation)
     misfit = float(np.mean(np.where(seen, values, 0.0) ** 2))
-    return Fit(float(seen.mean()), misfit, float(1 - np.sqrt(misfit) / scan.truncation))
+    inliers = seen & (np.abs(values) < fit_distance * scan.voxel)
+    return Fit(float(seen.mean()), misfit, float(1 - np.sqrt(misfit) / scan.truncation), float(inliers.mean()))
+
+
+class ScanSurface:
+    """The observed surface voxels of a scan (centres, scan frame), for :func:`explained_share`."""
+
+    def __init__(self, scan: ScanSDF):
+        self.points = scan.grid_to_world(scan.surface_voxels())
+        self.tree = cKDTree(self.points) if len(self.points) else None
+        self.voxel = scan.voxel
+
+
+def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, half_extents: np.ndarray,
+                    pose_matrix: np.ndarray, fit_distance: float = 1.5) -> float:
+    """Of the scan's surface voxels inside the posed CAD box (5 % margin), the share within
+    ``fit_distance`` scan voxels of the CAD surface (its 32^3 distance field, trilinear)."""
+    if surface.tree is None:
+        return 0.0
+    centre = transform_points(pose_matrix, np.asarray(center, dtype=np.float64)[None])[0]
+    reach = float(np.linalg.norm(pose_matrix[:3, :3] @ (1.05 * np.asarray(half_extents))))
+    near = surface.tree.query_ball_point(centre, reach)
+    if not near:
+        return 0.0
+    local = transform_points(np.linalg.inv(pose_matrix), surface.points[near])
+    local = local[np.all(np.abs(local - center) <= 1.05 * np.asarray(half_extents), axis=1)]
+    if not len(local):
+        return 0.0
+    distance = map_coordinates(df, cad_to_df_grid(local).T, order=1, mode="nearest")
+    # DF voxels to metres: the model's mean scale times the DF voxel (the scale is near uniform).
+    metres = distance * DF_VOXEL * float(np.mean(np.linalg.norm(pose_matrix[:3, :3], axis=0)))
+    return float(np.mean(metres < fit_distance * surface.voxel))
 
 
 def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list | None = None,
@@ -77,22 +126,27 @@ def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list
 
 
 def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: list[np.ndarray],
-          box_centres: list[np.ndarray], settings: PruneSettings = PruneSettings(),
-          caps: list[int | None] | None = None, supports: list[int] | None = None) -> tuple[list[int], list[Fit]]:
+          boxes: list[tuple[np.ndarray, np.ndarray]], dfs: list[np.ndarray],
+          settings: PruneSettings = PruneSettings(), caps: list[int | None] | None = None,
+          supports: list[int] | None = None) -> tuple[list[int], list[Fit]]:
     """Which candidates survive, best first, and every candidate's :class:`Fit`.
 
     Candidate i is the 4x4 CAD -> scan matrix ``poses[i]`` of model ``models[i]``; per model m,
-    ``surfaces[m]`` are its surface points and ``box_centres[m]`` its box centre (raw CAD
-    frame), and ``caps[m]`` how many of its candidates may be kept at most (None: no limit).
-    ``supports[i]``: how many correspondences candidate i explains (None: rank by confidence
-    alone, as the paper does)."""
-    fits = [fit_in_scan(scan, surfaces[m], M) for M, m in zip(poses, models)]
-    support = np.ones(len(poses)) if supports is None else np.asarray(supports, dtype=np.float64)
-    rank = np.array([f.confidence for f in fits]) * support
+    ``surfaces[m]`` are its surface points, ``boxes[m]`` its box (centre, half extents; raw CAD
+    frame), ``dfs[m]`` its 32^3 distance field and ``caps[m]`` how many of its candidates may be
+    kept at most (None: no limit). ``supports[i]`` (how many correspondences candidate i
+    explains) only matters for ``settings.min_support``."""
+    fits = [fit_in_scan(scan, surfaces[m], M, settings.fit_distance) for M, m in zip(poses, models)]
+    support = np.full(len(poses), np.inf) if supports is None else np.asarray(supports, dtype=np.float64)
     ok = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
           and f.confidence >= settings.min_confidence and support[i] >= settings.min_support]
-    order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
-    centres = np.array([transform_points(M, np.asarray(box_centres[m], dtype=np.float64)[None])[0]
+    # The explained share costs a neighbourhood query: only for candidates still in the running.
+    scan_surface = ScanSurface(scan)
+    for i in ok:
+        fits[i].explained_share = explained_share(scan_surface, dfs[models[i]], *boxes[models[i]], poses[i],
+                                                  settings.fit_distance)
+    order = np.array(sorted(ok, key=lambda i: -fits[i].surface_fit), dtype=int)
+    centres = np.array([transform_points(M, np.asarray(boxes[m][0], dtype=np.float64)[None])[0]
                         for M, m in zip(poses, models)]).reshape(-1, 3)
     kept = suppress(centres, order, settings.suppression_radius, list(models),
                     [caps[m] for m in models] if caps is not None else None)

@@ -14,7 +14,8 @@ from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
-from scan2cad.core.pruning import PruneSettings, cad_surface_points, fit_in_scan, prune
+from scan2cad.core.pruning import PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan, prune
+from scan2cad.core.refinement import RefineSettings, refine_on_scan
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
 
@@ -94,25 +95,29 @@ def _box_scan(tmp_lo=-1.0, size=80, voxel=0.03):
 
 def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
     scan = _box_scan()
-    df = np.full((32, 32, 32), 5.0, np.float32)
-    df[:, 1, :] = 0.0      # a flat plate near the bottom of the CAD box (CAD y = -0.5 + 1/60)
+    # A flat plate near the bottom of the CAD box (CAD y = -0.5 + 1/60): the distance to it, in voxels.
+    df = np.broadcast_to(np.abs(np.arange(32) - 1.0)[None, :, None], (32, 32, 32)).astype(np.float32)
     surface = cad_surface_points(df)
     assert len(surface) == 32 * 32 and np.allclose(surface[:, 1], -0.5 + 1 / 60)
     on_floor = upright_pose(0, [0, 0, 0.5 - 1 / 60], [1, 1, 1]).matrix()  # the plate lies on the floor
     floating = upright_pose(0, [0, 0, 0.62], [1, 1, 1]).matrix()    # 12 cm above it, in free space
     buried = upright_pose(0, [0, 0, -0.5], [1, 1, 1]).matrix()      # under the floor, unseen
     fits = [fit_in_scan(scan, surface, M) for M in (on_floor, floating, buried)]
-    assert fits[0].confidence > 0.9 and fits[0].observed_share > 0.99
-    assert fits[1].confidence < 0.3 and fits[2].observed_share == 0.0
-    # Ranked by confidence; the buried one is rejected; the floating one is within 0.3 m of the
+    assert fits[0].confidence > 0.9 and fits[0].observed_share > 0.99 and fits[0].inlier_share > 0.99
+    assert fits[1].confidence < 0.3 and fits[1].inlier_share == 0.0 and fits[2].observed_share == 0.0
+    # The scan's floor inside the plate's box lies on the plate; none of it is in the floating one's box.
+    box = (np.array([0.0, -0.5 + 1 / 60, 0.0]), np.array([0.5, 0.1, 0.5]))
+    floor = ScanSurface(scan)
+    assert explained_share(floor, df, *box, on_floor) > 0.99 and explained_share(floor, df, *box, floating) == 0.0
+    # Ranked by surface fit; the buried one is rejected; the floating one is within 0.3 m of the
     # plate on the floor and is suppressed, unless the radius is smaller.
-    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)])
-    assert kept == [2]
-    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)],
-                    PruneSettings(suppression_radius=0.05))
+    candidates = [floating, buried, on_floor]
+    kept, fits = prune(scan, candidates, [0, 0, 0], [surface], [box], [df])
+    assert kept == [2] and fits[2].surface_fit > 0.99
+    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], PruneSettings(suppression_radius=0.05))
     assert kept == [2, 0]
-    kept, _ = prune(scan, [floating, buried, on_floor], [0, 0, 0], [surface], [np.zeros(3)],
-                    PruneSettings(suppression_radius=0.05), caps=[1])
+    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], PruneSettings(suppression_radius=0.05),
+                    caps=[1])
     assert kept == [2]
 
 
@@ -120,6 +125,29 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
 def demo_scan():
     data = Dataset(DEMO)
     return load_scan_sdf(data.scan_mesh_path(SCAN_ID))
+
+
+def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
+    data = Dataset(DEMO)
+    annotation, library = data.annotation(SCAN_ID), data.library()
+    truths, starts, surfaces = [], [], []
+    for m in annotation.models:
+        truth = Pose.from_matrix(annotation.cad_to_scan(m))
+        truths.append(truth)
+        # 10 cm off, turned 8 degrees and 10 % too big: the heatmap poses' typical errors on new models.
+        starts.append(Pose(truth.t + [0.08, -0.06, 0.02], matrix_to_quat(_yaw(np.radians([8.0]))[0] @ truth.R),
+                           truth.s * 1.1))
+        surfaces.append(cad_surface_points(load_cad_model(library.get(m.catid, m.id_cad).path, m.catid, m.id_cad).df))
+    models = list(range(len(truths)))
+    refined = refine_on_scan(demo_scan, starts, models, surfaces)
+    before = np.array([np.linalg.norm(p.t - t.t) for p, t in zip(starts, truths)])
+    after = np.array([np.linalg.norm(p.t - t.t) for p, t in zip(refined, truths)])
+    assert np.all(after < before) and np.median(after) < 0.05, after.round(3)
+    turned = [quat_angle_deg(p.q, t.q) for p, t in zip(refined, truths)]  # symmetric tables may stay turned
+    assert np.median(turned) < 4.0, np.round(turned, 1)
+    assert np.median([np.abs(p.s / t.s - 1).max() for p, t in zip(refined, truths)]) < 0.09
+    unchanged = refine_on_scan(demo_scan, starts, models, surfaces, RefineSettings(iterations=0))
+    assert [p.as_dict() for p in unchanged] == [p.as_dict() for p in starts]
 
 
 def _scene_cads(data):
@@ -135,7 +163,7 @@ def test_pipeline_with_true_correspondences_places_the_demo_objects(demo_scan, t
     oracle = OraclePredictor(data.annotation(SCAN_ID), [c.key for c in cads])
     stages = []
     result = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID, progress=lambda s, f: stages.append((s, f)))
-    assert [s for s, _ in stages] == ["voxelize", "keypoints", "correspondences", "alignment", "pruning"]
+    assert [s for s, _ in stages] == ["voxelize", "keypoints", "correspondences", "alignment", "refinement", "pruning"]
     assert stages[-1][1] == 1.0
     counts = data.appearances()[SCAN_ID]
     placed = [a.key for a in result.alignments]
@@ -145,7 +173,7 @@ def test_pipeline_with_true_correspondences_places_the_demo_objects(demo_scan, t
                      data.appearances())
     assert score.instance_average >= 0.5, score.per_class_counts
     for a in result.alignments:
-        assert {"confidence", "observed_share", "compatibility", "energy"} <= set(a.scores)
+        assert {"confidence", "observed_share", "surface_fit", "compatibility", "energy"} <= set(a.scores)
         assert a.scores["observed_share"] >= 0.3
     # Deterministic, and cancellable between stages.
     again = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID)
@@ -249,9 +277,10 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     from scan2cad.core.pipeline import PipelineSettings
 
     args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
-                                      "--align", "headings=8", "--min-support", "3"])
+                                      "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0"])
     settings = _with_acceptance(PipelineSettings(), args)
     assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
+    assert settings.refine.iterations == 0
     assert PipelineSettings().align.scale_prior == AlignSettings().scale_prior  # the defaults stay untouched
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
                            "--align", "prior=5"], capture_output=True, text=True)

@@ -1,0 +1,142 @@
+"""Refining candidate poses on the scan's geometry: :func:`refine_on_scan`.
+
+The heatmap optimisation (:mod:`.alignment`) can only be as exact as the heatmaps, and on
+CAD models the network never saw they are blurred and often a third of the object off.
+The scan itself is exact where it was observed, so each candidate is then moved, turned
+about the vertical and rescaled per axis to put its CAD surface on the observed scan
+surface: Levenberg-Marquardt on
+
+    E = mean over observed CAD surface points x of (d(T x) / truncation)^2
+        + prior * ||log s - log s_0||^2
+
+where d is the scan's truncated signed distance (trilinear), "observed" leaves out points
+in unknown space (they cannot be checked, as in pruning) and s_0 is the candidate's scale
+from the heatmaps, which keeps a partly seen object from shrinking onto its seen part.
+On the tuning rooms (docs/BENCHMARKS.md) it raised the share of objects for which some
+candidate is right from 48 to 56 of 90.
+
+Like the heatmap solver, all candidates are solved as one batch (in chunks that bound
+memory) with per-candidate damping; it is deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .geometry import Pose, matrix_to_quat
+from .scan_sdf import ScanSDF
+
+
+@dataclass
+class RefineSettings:
+    iterations: int = 15        # 0 leaves the heatmap poses as they are
+    points: int = 600           # CAD surface points per candidate (a fixed sample of its surface)
+    scale_prior: float = 1.0    # weight of the pull towards the heatmap scale (0.1 and 10 did worse)
+    chunk: int = 512            # candidates solved at once, which bounds the memory
+
+
+# Central differences over one voxel on each axis, for the SDF gradient.
+_OFFSETS = torch.tensor([[0, 0, 0], [-.5, 0, 0], [.5, 0, 0], [0, -.5, 0], [0, .5, 0], [0, 0, -.5], [0, 0, .5]])
+
+
+class _ScanVolume:
+    """The scan SDF and its observed mask as one (1, 2, D, H, W) tensor for trilinear look-ups."""
+
+    def __init__(self, scan: ScanSDF):
+        observed = scan.known & (scan.sdf > -scan.truncation + 1e-4)
+        sdf = np.where(scan.known, scan.sdf, -scan.truncation).astype(np.float32)
+        self.volume = torch.from_numpy(np.stack([sdf, observed.astype(np.float32)]))[None]
+        inv = np.linalg.inv(scan.grid2world)
+        self.world_to_grid = torch.from_numpy(inv[:3, :3].T.copy()).float(), torch.from_numpy(inv[:3, 3]).float()
+        self.shape = torch.tensor(scan.shape, dtype=torch.float32)
+        self.voxel, self.truncation = scan.voxel, scan.truncation
+
+    def residuals(self, y: torch.Tensor):
+        """At scan points y (N, K, 3): residuals d / truncation (0 where unobserved), their
+        gradient in y (N, K, 3) and the observed mask (N, K)."""
+        A, b = self.world_to_grid
+        v = (y @ A + b)[:, :, None] + _OFFSETS                                    # (N, K, 7, 3)
+        grid = (2 * v / (self.shape - 1) - 1).flip(-1).reshape(1, -1, 1, 1, 3)  # (x, y, z) = (k, j, i)
+        look = F.grid_sample(self.volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        look = look[0, :, :, 0, 0].reshape(2, *v.shape[:3])
+        # Fully inside observed space only: a look-up that mixes in unknown voxels is unreliable.
+        seen = (look[1, ..., 0] > 0.99).float()
+        r = seen * look[0, ..., 0] / self.truncation
+        grad = seen[..., None] * (look[0, ..., 2::2] - look[0, ..., 1::2]) / (self.voxel * self.truncation)
+        return r, grad, seen
+
+
+def _solve(vol: _ScanVolume, X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, logs: torch.Tensor,
+           settings: RefineSettings):
+    """LM over (yaw, t, log s) of N candidates with CAD points X (N, K, 3)."""
+    logs0 = logs.clone()
+    up = torch.tensor([0.0, 0.0, 1.0])
+
+    def evaluate(R, t, logs):
+        local = X * torch.exp(logs)[:, None]
+        q = torch.einsum("nij,nkj->nki", R, local)                                 # y - t
+        r, g, seen = vol.residuals(q + t[:, None])
+        n = seen.sum(1).clamp_min(1)
+        # y = exp(yaw [up]x) R (s * x) + t: dy/dyaw = up x q, dy/dt = I, dy/dlog s_j = R[:, j] s_j x_j.
+        J = torch.cat([(g * torch.linalg.cross(up.expand_as(q), q)).sum(-1, keepdim=True), g,
+                       torch.einsum("nki,nij,nkj->nkj", g, R, local)], -1)
+        cost = (r ** 2).sum(1) / n + settings.scale_prior * ((logs - logs0) ** 2).sum(-1)
+        return r, J, n, cost
+
+    r, J, n, cost = evaluate(R, t, logs)
+    mu = torch.full((len(R),), 1e-2)
+    eye = torch.eye(3)
+    for _ in range(settings.iterations):
+        JtJ = torch.einsum("nki,nkj->nij", J, J) / n[:, None, None]
+        Jtr = torch.einsum("nki,nk->ni", J, r) / n[:, None]
+        JtJ[:, 4:, 4:] += settings.scale_prior * eye
+        Jtr[:, 4:] += settings.scale_prior * (logs - logs0)
+        damped = JtJ + torch.diag_embed(mu[:, None] * torch.diagonal(JtJ, dim1=-2, dim2=-1) + 1e-6)
+        step = -torch.linalg.solve(damped.double(), Jtr.double()[..., None])[..., 0].float()
+        c, s = torch.cos(step[:, 0]), torch.sin(step[:, 0])
+        z, o = torch.zeros_like(c), torch.ones_like(c)
+        turn = torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
+        R_new, t_new, logs_new = turn @ R, t + step[:, 1:4], logs + step[:, 4:]
+        r_new, J_new, n_new, cost_new = evaluate(R_new, t_new, logs_new)
+        better = cost_new < cost
+        R = torch.where(better[:, None, None], R_new, R)
+        t = torch.where(better[:, None], t_new, t)
+        logs = torch.where(better[:, None], logs_new, logs)
+        r = torch.where(better[:, None], r_new, r)
+        J = torch.where(better[:, None, None], J_new, J)
+        n = torch.where(better, n_new, n)
+        cost = torch.where(better, cost_new, cost)
+        mu = torch.where(better, mu / 3, mu * 4).clamp(1e-6, 1e6)
+    return R, t, logs
+
+
+def refine_on_scan(scan: ScanSDF, poses: list[Pose], models: list[int], surfaces: list[np.ndarray],
+                   settings: RefineSettings = RefineSettings()) -> list[Pose]:
+    """The poses (raw CAD frame -> scan) moved onto the scan's observed surface.
+
+    Candidate i is ``poses[i]`` of model ``models[i]``, whose surface points (raw CAD frame)
+    are ``surfaces[models[i]]``; a model without surface points keeps its poses. Rotation is
+    about the scan's vertical only (gravity-aligned scans, as the heatmap solver assumes)."""
+    if settings.iterations <= 0 or not poses:
+        return list(poses)
+    rng = np.random.default_rng(0)
+    samples = [s[rng.choice(len(s), settings.points, replace=len(s) < settings.points)] if len(s) else None
+               for s in surfaces]
+    movable = [i for i, m in enumerate(models) if samples[m] is not None]
+    out = list(poses)
+    vol = _ScanVolume(scan)
+    with torch.no_grad():
+        for start in range(0, len(movable), settings.chunk):
+            idx = movable[start:start + settings.chunk]
+            X = torch.from_numpy(np.stack([samples[models[i]] for i in idx])).float()
+            R = torch.from_numpy(np.stack([poses[i].R for i in idx])).float()
+            t = torch.from_numpy(np.stack([poses[i].t for i in idx])).float()
+            logs = torch.from_numpy(np.log(np.stack([poses[i].s for i in idx]))).float()
+            R, t, logs = _solve(vol, X, R, t, logs, settings)
+            for j, i in enumerate(idx):
+                out[i] = Pose(t[j].double().numpy(), matrix_to_quat(R[j].double().numpy()),
+                              np.exp(logs[j].double().numpy()))
+    return out
