@@ -308,6 +308,9 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
                                                    "correspondences (default: the pipeline's)")
     p.add_argument("--min-confidence", type=float, help="place only models of at least this confidence, 0..1 "
                                                         "(default: the pipeline's)")
+    p.add_argument("--min-surface-fit", type=float, help="place only models whose surface fit (the shares of "
+                                                         "CAD and scan surface on each other, multiplied) is at "
+                                                         "least this, 0..1 (default: the pipeline's)")
     p.add_argument("--max-objects", type=int, help="place at most this many models, the best first")
     p.add_argument("--align", action="append", metavar="NAME=VALUE",
                    help="override one of the pose optimisation's settings, e.g. scale_prior=10 (repeatable)")
@@ -318,7 +321,7 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
 
 def _with_acceptance(settings, args):
     """The acceptance options and ``--align NAME=VALUE`` applied to pipeline settings."""
-    for name in ("min_support", "min_confidence", "max_objects"):
+    for name in ("min_support", "min_confidence", "min_surface_fit", "max_objects"):
         if getattr(args, name) is not None:
             setattr(settings.prune, name, getattr(args, name))
     _with_options(settings.align, args.align, "--align")

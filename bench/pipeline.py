@@ -184,7 +184,8 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
         "method": method, "label": label, "scenes": per_scene, "data": str(data.root), "split": split, "command": command or " ".join(sys.argv),
         "machine": machine(), "threshold_sweep": {k: [v[0].tolist(), v[1].tolist()] for k, v in sweep.items()},
         "acceptance_sweep": acceptance,
-        "acceptance": {"min_confidence": settings.prune.min_confidence, "min_support": settings.prune.min_support,
+        "acceptance": {"min_surface_fit": settings.prune.min_surface_fit,
+                       "min_confidence": settings.prune.min_confidence, "min_support": settings.prune.min_support,
                        "max_objects": settings.prune.max_objects},
     }
     write_json(out / "report.json", report, indent=1)
@@ -193,7 +194,7 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
 
 
 METHODS = ("scan2cad", "fpfh")
-ACCEPTANCE_SCORES = ("support", "confidence")
+ACCEPTANCE_SCORES = ("surface_fit", "support", "confidence")
 
 
 def acceptance_sweep(all_errors: list[ScanErrors], scores: dict[str, list[dict]], name: str,
@@ -240,11 +241,12 @@ def _markdown(report: dict, evaluation) -> str:
              f"| whole pipeline | {t['median']:.1f} | {t['min']:.1f} | {t['max']:.1f} |"]
     lines += [f"| {name} | {v['median']:.2f} | {v['min']:.2f} | {v['max']:.2f} |" for name, v in stages.items()]
     lines += ["", f"Peak memory: {report['peak_memory_mb']:.0f} MB (the whole benchmark process).", ""]
-    lines += ["Placed models against a stricter acceptance threshold on their support (the pairs whose "
-              "heatmap they hit); precision counts every placed model, recall every annotated object:", "",
-              "| min support | placed | correct | precision | recall |", "|---|---|---|---|---|"]
-    lines += [f"| {r['threshold']:g} | {r['placed']} | {r['correct']} | {100 * r['precision']:.1f} % | "
-              f"{100 * r['recall']:.1f} % |" for r in report["acceptance_sweep"]["support"]]
+    lines += ["Placed models against a stricter acceptance threshold on their surface fit (the shares of "
+              "CAD and scan surface that lie on each other, multiplied); precision counts every placed model, "
+              "recall every annotated object:", "",
+              "| min surface fit | placed | correct | precision | recall |", "|---|---|---|---|---|"]
+    lines += [f"| {r['threshold']:.3g} | {r['placed']} | {r['correct']} | {100 * r['precision']:.1f} % | "
+              f"{100 * r['recall']:.1f} % |" for r in report["acceptance_sweep"]["surface_fit"]]
     lines.append("")
     return "\n".join(lines)
 

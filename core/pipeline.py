@@ -27,7 +27,7 @@ from .geometry import SYM_NONE
 from .keypoints import HarrisSettings, harris_keypoints
 from .meshes import cad_box, load_cad_mesh
 from .pruning import PruneSettings, cad_surface_points, prune
-from .refinement import RefineSettings, refine_on_scan
+from .refinement import RefineSettings, refine_on_scan, shortlist
 from .results import Alignment, AlignmentResult
 from .scan_sdf import ScanSDF, load_scan_sdf
 
@@ -148,6 +148,9 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
 
     candidates = align_models(per_model, settings.align)
     done("alignment")
+
+    candidates = [candidates[i] for i in shortlist([c.model for c in candidates], [c.support for c in candidates],
+                                                   [c.energy for c in candidates], settings.refine.max_candidates)]
 
     surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
     models = [c.model for c in candidates]

@@ -15,11 +15,15 @@ Candidates of all models are then ranked, and a candidate whose box centre is wi
 The paper ranks by confidence alone. Here the rank is a two-sided surface fit, as a
 registration's fitness is: the share of the CAD surface that lies on the observed scan
 surface (within 1.5 voxels), times the share of the observed scan surface inside the
-candidate's box that the CAD surface explains (within 1.5 voxels of it). The first alone
-prefers a small model tucked into a big object's surface, the second alone a big model
-swallowing its neighbours; the product prefers the model that is the object. On the
-tuning rooms (docs/BENCHMARKS.md) it placed 39 of 90 objects right where confidence
-times support, the rank before it, placed 28.
+candidate's box (1.5 voxels in from its faces, where floors, walls and supporting tops
+lie) that the CAD surface explains (within 1.5 voxels of it). The first alone prefers a
+small model tucked into a big object's surface, the second alone a big model swallowing
+its neighbours. The fit is weighted by the square root of the candidate's heatmap support:
+true correspondences are decisive, the network's weak on new models. On the tuning rooms
+(docs/BENCHMARKS.md) this placed 41 of 90 objects right with the network where
+confidence times support placed 24 (67 and 70 with true correspondences). Candidates
+whose surface fit is below ``min_surface_fit`` (0.1) are not placed, against the clutter
+of an unconstrained CAD set.
 """
 from __future__ import annotations
 
@@ -42,6 +46,7 @@ class PruneSettings:
     fit_distance: float = 1.5          # scan voxels: a surface point this close to the other surface fits
     min_confidence: float = 0.0        # candidates below it are dropped
     min_support: int = 0               # candidates explaining fewer correspondences are dropped
+    min_surface_fit: float = 0.1       # candidates whose surface fit is below it are dropped
     max_objects: int | None = None     # keep at most this many (best first)
 
 
@@ -55,7 +60,7 @@ class Fit:
 
     @property
     def surface_fit(self) -> float:
-        """The rank of the candidate: both shares at once, in [0, 1]."""
+        """Both shares at once, in [0, 1] (the rank weighs it by the heatmap support)."""
         return self.inlier_share * self.explained_share
 
 
@@ -88,17 +93,24 @@ class ScanSurface:
 
 def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, half_extents: np.ndarray,
                     pose_matrix: np.ndarray, fit_distance: float = 1.5) -> float:
-    """Of the scan's surface voxels inside the posed CAD box (5 % margin), the share within
-    ``fit_distance`` scan voxels of the CAD surface (its 32^3 distance field, trilinear)."""
+    """Of the scan's surface voxels inside the posed CAD box (``fit_distance`` scan voxels in
+    from its faces), the share within ``fit_distance`` scan voxels of the CAD surface (its
+    32^3 distance field, trilinear)."""
     if surface.tree is None:
         return 0.0
     centre = transform_points(pose_matrix, np.asarray(center, dtype=np.float64)[None])[0]
-    reach = float(np.linalg.norm(pose_matrix[:3, :3] @ (1.05 * np.asarray(half_extents))))
+    reach = float(np.linalg.norm(pose_matrix[:3, :3] @ np.asarray(half_extents)))
     near = surface.tree.query_ball_point(centre, reach)
     if not near:
         return 0.0
     local = transform_points(np.linalg.inv(pose_matrix), surface.points[near])
-    local = local[np.all(np.abs(local - center) <= 1.05 * np.asarray(half_extents), axis=1)]
+    # Only the box's inside, a fit distance in from each face: the floor under a table, the
+    # wall behind a cabinet and the desk under a screen lie on the faces, belong to no model
+    # and would count against every one.
+    scale = np.linalg.norm(pose_matrix[:3, :3], axis=0)
+    half = np.asarray(half_extents, dtype=np.float64)
+    inner = np.maximum(half - fit_distance * surface.voxel / scale, 0.5 * half)
+    local = local[np.all(np.abs(local - center) <= inner, axis=1)]
     if not len(local):
         return 0.0
     distance = map_coordinates(df, cad_to_df_grid(local).T, order=1, mode="nearest")
@@ -134,10 +146,10 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     Candidate i is the 4x4 CAD -> scan matrix ``poses[i]`` of model ``models[i]``; per model m,
     ``surfaces[m]`` are its surface points, ``boxes[m]`` its box (centre, half extents; raw CAD
     frame), ``dfs[m]`` its 32^3 distance field and ``caps[m]`` how many of its candidates may be
-    kept at most (None: no limit). ``supports[i]`` (how many correspondences candidate i
-    explains) only matters for ``settings.min_support``."""
+    kept at most (None: no limit). ``supports[i]``: how many correspondences candidate i
+    explains (None: 1 each), which weighs its rank and meets ``settings.min_support``."""
     fits = [fit_in_scan(scan, surfaces[m], M, settings.fit_distance) for M, m in zip(poses, models)]
-    support = np.full(len(poses), np.inf) if supports is None else np.asarray(supports, dtype=np.float64)
+    support = np.ones(len(poses)) if supports is None else np.asarray(supports, dtype=np.float64)
     ok = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
           and f.confidence >= settings.min_confidence and support[i] >= settings.min_support]
     # The explained share costs a neighbourhood query: only for candidates still in the running.
@@ -145,7 +157,11 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     for i in ok:
         fits[i].explained_share = explained_share(scan_surface, dfs[models[i]], *boxes[models[i]], poses[i],
                                                   settings.fit_distance)
-    order = np.array(sorted(ok, key=lambda i: -fits[i].surface_fit), dtype=int)
+    ok = [i for i in ok if fits[i].surface_fit >= settings.min_surface_fit]
+    # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
+    # models, true correspondences are decisive).
+    rank = np.array([f.surface_fit for f in fits]) * np.sqrt(support)
+    order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     centres = np.array([transform_points(M, np.asarray(boxes[m][0], dtype=np.float64)[None])[0]
                         for M, m in zip(poses, models)]).reshape(-1, 3)
     kept = suppress(centres, order, settings.suppression_radius, list(models),

@@ -13,7 +13,8 @@ where d is the scan's truncated signed distance (trilinear), "observed" leaves o
 in unknown space (they cannot be checked, as in pruning) and s_0 is the candidate's scale
 from the heatmaps, which keeps a partly seen object from shrinking onto its seen part.
 On the tuning rooms (docs/BENCHMARKS.md) it raised the share of objects for which some
-candidate is right from 48 to 56 of 90.
+candidate is right from 48 to 56 of 90. With true correspondences, which fix the pose
+already, it and the rank that goes with it cost a few objects (docs/BENCHMARKS.md).
 
 Like the heatmap solver, all candidates are solved as one batch (in chunks that bound
 memory) with per-candidate damping; it is deterministic.
@@ -33,6 +34,7 @@ from .scan_sdf import ScanSDF
 @dataclass
 class RefineSettings:
     iterations: int = 15        # 0 leaves the heatmap poses as they are
+    max_candidates: int = 3000  # above it, each model keeps an equal share: its best by heatmap support
     points: int = 600           # CAD surface points per candidate (a fixed sample of its surface)
     scale_prior: float = 1.0    # weight of the pull towards the heatmap scale (0.1 and 10 did worse)
     chunk: int = 512            # candidates solved at once, which bounds the memory
@@ -111,6 +113,27 @@ def _solve(vol: _ScanVolume, X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, 
         cost = torch.where(better, cost_new, cost)
         mu = torch.where(better, mu / 3, mu * 4).clamp(1e-6, 1e6)
     return R, t, logs
+
+
+def shortlist(models: list[int], supports: list[int], energies: list[float], budget: int) -> list[int]:
+    """Indices (in input order) of the candidates to refine: all of them when there are at most
+    ``budget``; else each model's best ``budget / models`` (most heatmap support first, then
+    lowest energy). With a pool of 100 models refining every restart would be most of a run's
+    time, and the heatmap support is a weak guide: on the tuning rooms keeping 32 of each
+    model's (at most 96) candidates placed 38 objects of 90 right against 39 with all, 16
+    placed 28; on the 20 benchmark rooms 32 placed 41 of 156 against 45 with all (both with
+    an earlier version of the rank)."""
+    if len(models) <= budget:
+        return list(range(len(models)))
+    per_model = max(1, budget // len(set(models)))
+    order = sorted(range(len(models)), key=lambda i: (-supports[i], energies[i]))
+    taken: dict[int, int] = {}
+    keep = []
+    for i in order:
+        if taken.get(models[i], 0) < per_model:
+            taken[models[i]] = taken.get(models[i], 0) + 1
+            keep.append(i)
+    return sorted(keep)
 
 
 def refine_on_scan(scan: ScanSDF, poses: list[Pose], models: list[int], surfaces: list[np.ndarray],

@@ -15,7 +15,7 @@ from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan, prune
-from scan2cad.core.refinement import RefineSettings, refine_on_scan
+from scan2cad.core.refinement import RefineSettings, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
 
@@ -114,11 +114,19 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
     candidates = [floating, buried, on_floor]
     kept, fits = prune(scan, candidates, [0, 0, 0], [surface], [box], [df])
     assert kept == [2] and fits[2].surface_fit > 0.99
-    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], PruneSettings(suppression_radius=0.05))
+    loose = PruneSettings(suppression_radius=0.05, min_surface_fit=0.0)
+    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], loose)
     assert kept == [2, 0]
-    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], PruneSettings(suppression_radius=0.05),
-                    caps=[1])
+    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], loose, caps=[1])
     assert kept == [2]
+    # The default acceptance drops the floating plate, which fits no surface, even when not suppressed.
+    kept, _ = prune(scan, candidates, [0, 0, 0], [surface], [box], [df], PruneSettings(suppression_radius=0.05))
+    assert kept == [2]
+    # Two plates that fit the floor equally well: the one more correspondences support goes first.
+    beside = upright_pose(0, [0, 0.35, 0.5 - 1 / 60], [1, 1, 1]).matrix()
+    for supports, order in (([1, 9], [1, 0]), ([9, 1], [0, 1])):
+        kept, _ = prune(scan, [on_floor, beside], [0, 0], [surface], [box], [df], supports=supports)
+        assert kept == order
 
 
 @pytest.fixture(scope="module")
@@ -148,6 +156,17 @@ def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
     assert np.median([np.abs(p.s / t.s - 1).max() for p, t in zip(refined, truths)]) < 0.09
     unchanged = refine_on_scan(demo_scan, starts, models, surfaces, RefineSettings(iterations=0))
     assert [p.as_dict() for p in unchanged] == [p.as_dict() for p in starts]
+
+
+def test_shortlist_keeps_everything_within_budget_and_else_each_models_best():
+    models = [0, 0, 0, 1, 1, 0, 1]
+    supports = [3, 9, 3, 1, 0, 7, 2]
+    energies = [2.0, 5.0, 1.0, 0.5, 0.1, 9.0, 3.0]
+    assert shortlist(models, supports, energies, 7) == list(range(7))
+    # 2 a model: model 0's supports 9 and 7, model 1's 2 and 1; in input order.
+    assert shortlist(models, supports, energies, 4) == [1, 3, 5, 6]
+    # 3 a model: model 0's tie at support 3 goes to the lower energy (index 2).
+    assert shortlist(models, supports, energies, 6) == [1, 2, 3, 4, 5, 6]
 
 
 def _scene_cads(data):
