@@ -77,8 +77,9 @@ def heatmap_pyramid(heatmaps: torch.Tensor, levels: int) -> list[torch.Tensor]:
     return out
 
 
-# The look-up points for a value and its central differences: v, v -+ half a voxel on each axis.
-_OFFSETS = torch.tensor([[0, 0, 0], [-.5, 0, 0], [.5, 0, 0], [0, -.5, 0], [0, .5, 0], [0, 0, -.5], [0, 0, .5]])
+# The look-up points for a value and its central differences: v, v -+ half a voxel on each axis
+# (the refinement on the scan samples its SDF the same way).
+CENTRAL_DIFFERENCES = torch.tensor([[0, 0, 0], [-.5, 0, 0], [.5, 0, 0], [0, -.5, 0], [0, .5, 0], [0, 0, -.5], [0, 0, .5]])
 
 
 def _sample(volumes: torch.Tensor, v: torch.Tensor, with_gradient: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -86,7 +87,7 @@ def _sample(volumes: torch.Tensor, v: torch.Tensor, with_gradient: bool) -> tupl
     (voxel centres at integers, axes in array order), zero outside the grid: values (P, K) and,
     if asked, gradients (P, K, 3) by central differences over one voxel."""
     g = volumes.shape[-1]
-    pts = v[:, :, None] + _OFFSETS if with_gradient else v[:, :, None]         # (P, K, O, 3)
+    pts = v[:, :, None] + CENTRAL_DIFFERENCES if with_gradient else v[:, :, None]  # (P, K, O, 3)
     grid = (2 * pts / (g - 1) - 1).flip(-1)  # grid_sample wants (x, y, z) = (last, middle, first) axis
     looked = F.grid_sample(volumes, grid[:, :, :, None, :], mode="bilinear", padding_mode="zeros",
                            align_corners=True)[:, 0, :, :, 0]                   # (P, K, O)

@@ -115,7 +115,7 @@ def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, ha
         return 0.0
     distance = map_coordinates(df, cad_to_df_grid(local).T, order=1, mode="nearest")
     # DF voxels to metres: the model's mean scale times the DF voxel (the scale is near uniform).
-    metres = distance * DF_VOXEL * float(np.mean(np.linalg.norm(pose_matrix[:3, :3], axis=0)))
+    metres = distance * DF_VOXEL * float(np.mean(scale))
     return float(np.mean(metres < fit_distance * surface.voxel))
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from .alignment import CENTRAL_DIFFERENCES
 from .geometry import Pose, matrix_to_quat
 from .scan_sdf import ScanSDF
 
@@ -38,10 +39,6 @@ class RefineSettings:
     points: int = 600           # CAD surface points per candidate (a fixed sample of its surface)
     scale_prior: float = 1.0    # weight of the pull towards the heatmap scale (0.1 and 10 did worse)
     chunk: int = 512            # candidates solved at once, which bounds the memory
-
-
-# Central differences over one voxel on each axis, for the SDF gradient.
-_OFFSETS = torch.tensor([[0, 0, 0], [-.5, 0, 0], [.5, 0, 0], [0, -.5, 0], [0, .5, 0], [0, 0, -.5], [0, 0, .5]])
 
 
 class _ScanVolume:
@@ -60,7 +57,7 @@ class _ScanVolume:
         """At scan points y (N, K, 3): residuals d / truncation (0 where unobserved), their
         gradient in y (N, K, 3) and the observed mask (N, K)."""
         A, b = self.world_to_grid
-        v = (y @ A + b)[:, :, None] + _OFFSETS                                    # (N, K, 7, 3)
+        v = (y @ A + b)[:, :, None] + CENTRAL_DIFFERENCES                        # (N, K, 7, 3)
         grid = (2 * v / (self.shape - 1) - 1).flip(-1).reshape(1, -1, 1, 1, 3)  # (x, y, z) = (k, j, i)
         look = F.grid_sample(self.volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         look = look[0, :, :, 0, 0].reshape(2, *v.shape[:3])
