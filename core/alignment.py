@@ -10,8 +10,8 @@ with trilinear heatmap look-ups. E is minimised by Levenberg-Marquardt over an i
 9-vector (rotation in so(3) through the exponential map, translation, log scale) on a
 3-level heatmap pyramid, coarse to fine (coarse levels have gradients far from the peaks).
 Restarts begin at each kept scan point (the CAD origin placed so that p_j lands on its
-heatmap's peak) at a few headings, with the predicted scale; every restart gives a
-candidate, so one model can be placed several times in a room.
+heatmap's peak, or on each of its few highest peaks) at a few headings, with the predicted
+scale; every restart gives a candidate, so one model can be placed several times in a room.
 
 All restarts of all models are solved together as one batch (torch), not in a Python loop.
 Heatmaps are normalised to a peak of 1 before solving, so every correspondence weighs the
@@ -38,6 +38,10 @@ class AlignSettings:
     iterations: int = 12                 # LM steps per pyramid level
     headings: int = 4                    # initial headings per restart (turns about the vertical)
     max_restarts: int = 24               # scan points used as restarts per model (best compatibility first)
+    # Starts per scan point: its heatmap's highest local maxima. 3 gave 2 more right of 90 on
+    # the tuning rooms but 5 fewer of 156 on the 20 benchmark rooms, at 2 to 3 times the
+    # alignment and refinement time (docs/BENCHMARKS.md): the default stays at the highest.
+    peaks: int = 1
     # lambda, on log scale relative to the predicted scale. At 30 a 20 % change of one axis
     # costs about one wholly missed correspondence; at 1 noisy heatmaps inflated the scale
     # (the scan points then fall on the heatmaps' central mass): 69 % of the placed models
@@ -205,24 +209,46 @@ class _Problem:
         return R, t, logs, r
 
 
+def heatmap_peaks(heatmaps: np.ndarray, count: int, radius: int = 2, floor: float = 0.1) -> list[np.ndarray]:
+    """Per heatmap, the CAD-frame points of its ``count`` highest local maxima (over a
+    (2 radius + 1)^3 neighbourhood), best first, those under ``floor`` of the peak left out."""
+    h = torch.from_numpy(np.asarray(heatmaps, dtype=np.float32))[:, None]
+    top = F.max_pool3d(h, 2 * radius + 1, stride=1, padding=radius)
+    peak = h.flatten(1).amax(1)[:, None, None, None, None]
+    is_max = ((h == top) & (h >= floor * peak)).flatten(1)
+    value = torch.where(is_max, h.flatten(1), torch.full_like(h.flatten(1), -1.0))
+    best = torch.topk(value, min(count, value.shape[1]), dim=1)
+    out = []
+    for v, i in zip(best.values.numpy(), best.indices.numpy()):
+        i = i[v >= 0] if (v >= 0).any() else i[:1]
+        out.append(np.stack(np.unravel_index(i, (DF_DIM,) * 3), 1) * DF_VOXEL + DF_GRID2WORLD[:3, 3])
+    return out
+
+
 def _starts(models: list[ModelCorrespondences], settings: AlignSettings):
-    """Initial poses (M, K, ...): per model, its best scan points (by compatibility), each at a
-    few headings, the CAD origin placed so that the point lands on the peak of its heatmap;
-    models with fewer points repeat their last start (``valid`` marks the real ones)."""
+    """Initial poses (M, K, ...): per model, its best scan points (by compatibility), each at its
+    heatmap's few highest peaks and a few headings, the CAD origin placed so that the point
+    lands on the peak; models with fewer starts repeat their last (``valid`` marks the real ones).
+
+    More than one peak (``settings.peaks``) because on CAD models the network never saw the
+    heatmaps are multimodal: on the tuning rooms the true point was the highest peak for 24 %
+    of the pairs on their object and among the three highest for 58 % (docs/BENCHMARKS.md)."""
     headings = 2 * np.pi * np.arange(settings.headings) / settings.headings
     rotations = _yaw(headings) @ UPRIGHT
-    k = settings.headings * min(settings.max_restarts, max(len(m.points) for m in models))
+    per_model = []
+    for m in models:
+        order = np.argsort(-m.compatibility, kind="stable")[:settings.max_restarts]
+        scale = np.median(m.scales, axis=0)
+        scale = np.where(scale > 0.05, scale, 1.0)    # the network does not force positive scales
+        peaks = heatmap_peaks(m.heatmaps[order], settings.peaks)
+        per_model.append((scale, [(Rh, m.points[j] - Rh @ (scale * peak))
+                                  for j, points in zip(order, peaks) for peak in points for Rh in rotations]))
+    k = max(len(starts) for _, starts in per_model)
     R = np.zeros((len(models), k, 3, 3))
     t = np.zeros((len(models), k, 3))
     logs = np.zeros((len(models), k, 3))
     valid = np.zeros((len(models), k), dtype=bool)
-    for i, m in enumerate(models):
-        order = np.argsort(-m.compatibility, kind="stable")[:settings.max_restarts]
-        scale = np.median(m.scales, axis=0)
-        scale = np.where(scale > 0.05, scale, 1.0)    # the network does not force positive scales
-        flat = m.heatmaps.reshape(len(m.points), -1)
-        peaks = np.stack(np.unravel_index(np.argmax(flat[order], 1), (DF_DIM,) * 3), 1) * DF_VOXEL + DF_GRID2WORLD[:3, 3]
-        starts = [(Rh, m.points[j] - Rh @ (scale * peak)) for j, peak in zip(order, peaks) for Rh in rotations]
+    for i, (scale, starts) in enumerate(per_model):
         for slot in range(k):
             Rh, th = starts[min(slot, len(starts) - 1)]
             R[i, slot], t[i, slot], logs[i, slot] = Rh, th, np.log(scale)

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import DEMO
 from scan2cad.bench.oracle import OraclePredictor
-from scan2cad.core.alignment import UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models
+from scan2cad.core.alignment import UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models, heatmap_peaks
 from scan2cad.core.cad_df import cad_to_df_grid
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
@@ -60,6 +60,31 @@ def test_lm_recovers_a_9dof_pose_from_heatmaps():
     # Upright: every candidate keeps the CAD's +Y on the scan's +Z.
     for c in candidates:
         assert np.allclose(c.pose.R @ [0, 1, 0], [0, 0, 1], atol=1e-5)
+
+
+def test_starts_from_every_high_peak_of_multimodal_heatmaps():
+    rng = np.random.default_rng(3)
+    cad = rng.uniform(-0.4, 0.4, (12, 3)) * [0.35, 0.8, 0.6]
+    truth = upright_pose(-20, [1.0, 2.0, 0.5], [0.9, 1.0, 1.1])
+    scan, heat = posed_pairs(cad, truth, rng)
+    # Each heatmap's highest peak is a decoy 0.3 along the CAD's x, as on models the network
+    # never saw (a cabinet corner taken for its neighbour); the decoys agree on a wrong pose, and
+    # the true point is each heatmap's second peak.
+    decoys = cad + [0.3, 0, 0]
+    heat = np.stack([0.8 * h + gaussian_heatmap(d) for h, d in zip(heat, decoys)])
+    peaks = heatmap_peaks(heat, 3)
+    assert all(len(p) == 2 for p in peaks)  # two local maxima each; the flat rest is not a peak
+    assert np.allclose(peaks[0][0], decoys[0], atol=1 / 32) and np.allclose(peaks[0][1], cad[0], atol=1 / 32)
+    m = ModelCorrespondences(scan, heat, np.tile(truth.s, (12, 1)), np.ones(12))
+
+    def best_error(settings):
+        candidates = align_models([m], settings)
+        return len(candidates), min(np.linalg.norm(c.pose.t - truth.t) for c in candidates)
+
+    count, error = best_error(AlignSettings(peaks=2))
+    assert count == 12 * 2 * AlignSettings().headings and error < 0.02
+    _, argmax_only = best_error(AlignSettings(peaks=1))  # every start on the decoys' pose
+    assert argmax_only > 0.04
 
 
 def test_one_model_in_two_places_and_models_solved_together():
