@@ -220,7 +220,7 @@ def heatmap_peaks(heatmaps: np.ndarray, count: int, radius: int = 2, floor: floa
     best = torch.topk(value, min(count, value.shape[1]), dim=1)
     out = []
     for v, i in zip(best.values.numpy(), best.indices.numpy()):
-        i = i[v >= 0] if (v >= 0).any() else i[:1]
+        i = i[v >= 0]  # never empty: the highest voxel is a local maximum
         out.append(np.stack(np.unravel_index(i, (DF_DIM,) * 3), 1) * DF_VOXEL + DF_GRID2WORLD[:3, 3])
     return out
 
