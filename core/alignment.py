@@ -10,8 +10,10 @@ with trilinear heatmap look-ups. E is minimised by Levenberg-Marquardt over an i
 9-vector (rotation in so(3) through the exponential map, translation, log scale) on a
 3-level heatmap pyramid, coarse to fine (coarse levels have gradients far from the peaks).
 Restarts begin at each kept scan point (the CAD origin placed so that p_j lands on its
-heatmap's peak, or on each of its few highest peaks) at a few headings, with the predicted
-scale; every restart gives a candidate, so one model can be placed several times in a room.
+heatmap's peak, or on each of its few highest peaks) at a few headings, and at the poses
+that two correspondences fix together and most of the model's pairs agree with, all with
+the predicted scale; every restart gives a candidate, so one model can be placed several
+times in a room.
 
 All restarts of all models are solved together as one batch (torch), not in a Python loop.
 Heatmaps are normalised to a peak of 1 before solving, so every correspondence weighs the
@@ -47,6 +49,14 @@ class AlignSettings:
     # (the scan points then fall on the heatmaps' central mass): 69 % of the placed models
     # were over 50 % off in some axis (docs/BENCHMARKS.md).
     scale_prior: float = 30.0
+    # Starts from two correspondences that agree on a pose (see two_point_starts): at most this
+    # many a model, beside the single-point starts. With true correspondences 24 placed 159 of
+    # the 187 benchmark objects against 151 without; with the network the same 51 of 156, at
+    # 1.1 s more a scene (docs/BENCHMARKS.md). 0: none.
+    two_point_starts: int = 24
+    two_point_pairs: int = 48            # best pairs (by compatibility) those hypotheses are built from
+    two_point_peaks: int = 3             # highest local maxima of each heatmap they may use
+    two_point_tolerance: float = 0.08    # metres two correspondences may disagree by
     upright: bool = True                 # rotate about the scan's vertical only (gravity-aligned scans)
     damping: float = 1e-2                # initial LM damping (relative to the diagonal)
 
@@ -225,10 +235,67 @@ def heatmap_peaks(heatmaps: np.ndarray, count: int, radius: int = 2, floor: floa
     return out
 
 
+def _heat_at(heatmaps: np.ndarray, peaks: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Heatmap values (relative to each peak) at CAD points x (H, N, 3) of the N heatmaps, nearest voxel."""
+    ijk = np.rint((x - DF_GRID2WORLD[:3, 3]) / DF_VOXEL).astype(np.int64)
+    inside = np.all((ijk >= 0) & (ijk < DF_DIM), axis=-1)
+    ijk = np.where(inside[..., None], ijk, 0)
+    n = np.broadcast_to(np.arange(heatmaps.shape[0]), inside.shape)
+    return np.where(inside, heatmaps[n, ijk[..., 0], ijk[..., 1], ijk[..., 2]] / peaks[n], 0.0)
+
+
+def two_point_starts(m: ModelCorrespondences, scale: np.ndarray, settings: AlignSettings) -> list[tuple]:
+    """Upright poses from two correspondences at once: scan points p_j, p_k and CAD points c_a,
+    c_b (peaks of their heatmaps) fix the heading and the translation when the two differences
+    agree in height and horizontal length (within the tolerance) and the points lie at least
+    twice the tolerance apart horizontally (closer, the heading is noise). Each such pose is
+    scored by how many of the model's pairs then land on their heatmaps (at least half their
+    peak); the best-scored, distinct by 15 cm or 20 degrees, are returned as (R, t) starts.
+
+    Why: the single-point starts try four fixed headings and one peak per heatmap; on unseen
+    models the true point is often a lower peak, and a heading between the four must be found
+    by the LM on blurred heatmaps."""
+    order = np.argsort(-m.compatibility, kind="stable")[:settings.two_point_pairs]
+    if len(order) < 2:
+        return []
+    heat = np.asarray(m.heatmaps[order], dtype=np.float32)
+    tops = heat.reshape(len(order), -1).max(1).clip(1e-12)
+    peaks = heatmap_peaks(heat, settings.two_point_peaks)
+    # One row per (pair, peak): its scan point and its CAD point turned upright at heading 0.
+    point = np.concatenate([np.repeat(m.points[j][None], len(ps), 0) for j, ps in zip(order, peaks)])
+    cad = np.concatenate([(scale * ps) @ UPRIGHT.T for ps in peaks])
+    owner = np.concatenate([np.full(len(ps), j) for j, ps in enumerate(peaks)])
+    a, b = np.triu_indices(len(point), 1)
+    a, b = a[owner[a] != owner[b]], b[owner[a] != owner[b]]
+    d_scan, d_cad = point[b] - point[a], cad[b] - cad[a]
+    h_scan, h_cad = np.linalg.norm(d_scan[:, :2], axis=1), np.linalg.norm(d_cad[:, :2], axis=1)
+    tol = settings.two_point_tolerance
+    ok = (np.abs(d_scan[:, 2] - d_cad[:, 2]) < tol) & (np.abs(h_scan - h_cad) < tol) & (h_scan > 2 * tol)
+    a, b, d_scan, d_cad = a[ok], b[ok], d_scan[ok], d_cad[ok]
+    if not len(a):
+        return []
+    yaw = np.arctan2(d_scan[:, 1], d_scan[:, 0]) - np.arctan2(d_cad[:, 1], d_cad[:, 0])
+    Rz = _yaw(yaw)
+    t = ((point[a] + point[b]) - np.einsum("hij,hj->hi", Rz, cad[a] + cad[b])) / 2
+    # Consensus: every pair of the model taken into the CAD frame by each hypothesis.
+    R = Rz @ UPRIGHT
+    x = np.einsum("hji,hnj->hni", R, m.points[order][None] - t[:, None]) / scale
+    support = (_heat_at(heat, tops, x) >= 0.5).sum(1)
+    chosen: list[int] = []
+    for h in np.argsort(-support, kind="stable"):
+        if len(chosen) == settings.two_point_starts:
+            break
+        if all(np.linalg.norm(t[h] - t[c]) > 0.15 or abs(np.angle(np.exp(1j * (yaw[h] - yaw[c])))) > np.radians(20)
+               for c in chosen):
+            chosen.append(int(h))
+    return [(R[h], t[h]) for h in chosen]
+
+
 def _starts(models: list[ModelCorrespondences], settings: AlignSettings):
     """Initial poses (M, K, ...): per model, its best scan points (by compatibility), each at its
     heatmap's few highest peaks and a few headings, the CAD origin placed so that the point
-    lands on the peak; models with fewer starts repeat their last (``valid`` marks the real ones).
+    lands on the peak, and then its two-point starts (:func:`two_point_starts`); models with
+    fewer starts repeat their last (``valid`` marks the real ones).
 
     More than one peak (``settings.peaks``) because on CAD models the network never saw the
     heatmaps are multimodal: on the tuning rooms the true point was the highest peak for 24 %
@@ -241,8 +308,11 @@ def _starts(models: list[ModelCorrespondences], settings: AlignSettings):
         scale = np.median(m.scales, axis=0)
         scale = np.where(scale > 0.05, scale, 1.0)    # the network does not force positive scales
         peaks = heatmap_peaks(m.heatmaps[order], settings.peaks)
-        per_model.append((scale, [(Rh, m.points[j] - Rh @ (scale * peak))
-                                  for j, points in zip(order, peaks) for peak in points for Rh in rotations]))
+        starts = [(Rh, m.points[j] - Rh @ (scale * peak)) for j, points in zip(order, peaks) for peak in points
+                  for Rh in rotations]
+        if settings.two_point_starts:
+            starts += two_point_starts(m, scale, settings)
+        per_model.append((scale, starts))
     k = max(len(starts) for _, starts in per_model)
     R = np.zeros((len(models), k, 3, 3))
     t = np.zeros((len(models), k, 3))

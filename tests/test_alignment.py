@@ -7,7 +7,8 @@ import pytest
 
 from conftest import DEMO
 from scan2cad.bench.oracle import OraclePredictor
-from scan2cad.core.alignment import UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models, heatmap_peaks
+from scan2cad.core.alignment import (UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models, heatmap_peaks,
+                                    two_point_starts)
 from scan2cad.core.cad_df import cad_to_df_grid
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
@@ -48,7 +49,7 @@ def test_lm_recovers_a_9dof_pose_from_heatmaps():
     # weak prior they win.
     predicted = np.array([0.88, 1.21, 0.99])
     m = ModelCorrespondences(scan, heat, np.tile(predicted, (12, 1)), rng.uniform(0.5, 1, 12))
-    candidates = align_models([m])
+    candidates = align_models([m], AlignSettings(two_point_starts=0))
     assert len(candidates) == 12 * AlignSettings().headings
     best = min(candidates, key=lambda c: c.energy)
     assert np.linalg.norm(best.pose.t - truth.t) < 0.02
@@ -81,10 +82,41 @@ def test_starts_from_every_high_peak_of_multimodal_heatmaps():
         candidates = align_models([m], settings)
         return len(candidates), min(np.linalg.norm(c.pose.t - truth.t) for c in candidates)
 
-    count, error = best_error(AlignSettings(peaks=2))
+    count, error = best_error(AlignSettings(peaks=2, two_point_starts=0))
     assert count == 12 * 2 * AlignSettings().headings and error < 0.02
-    _, argmax_only = best_error(AlignSettings(peaks=1))  # every start on the decoys' pose
+    _, argmax_only = best_error(AlignSettings(peaks=1, two_point_starts=0))  # every start on the decoys' pose
     assert argmax_only > 0.04
+
+
+def test_pairs_of_correspondences_start_where_no_single_point_start_reaches():
+    # A case where the single-point starts all end on the decoys or short of the truth (in most
+    # seeds of this set-up some single-point start gets there anyway).
+    rng = np.random.default_rng(7)
+    cad = rng.uniform(-0.4, 0.4, (12, 3)) * [0.35, 0.8, 0.6]
+    truth = upright_pose(45, [1.0, 2.0, 0.5], [0.9, 1.0, 1.1])  # halfway between the fixed headings
+    scan, heat = posed_pairs(cad, truth, rng)
+    decoys = cad + [0.3, 0, 0]   # the highest peaks agree on a wrong pose, as in the test above
+    heat = np.stack([0.8 * h + gaussian_heatmap(d) for h, d in zip(heat, decoys)])
+    m = ModelCorrespondences(scan, heat, np.tile(truth.s, (12, 1)), np.ones(12))
+
+    def best(settings):
+        candidates = align_models([m], settings)
+        c = min(candidates, key=lambda c: np.linalg.norm(c.pose.t - truth.t))
+        return len(candidates), np.linalg.norm(c.pose.t - truth.t), quat_angle_deg(c.pose.q, truth.q)
+
+    _, single, _ = best(AlignSettings(two_point_starts=0))
+    assert single > 0.04
+    count, error, angle = best(AlignSettings(two_point_starts=4))
+    assert 12 * AlignSettings().headings < count <= 12 * AlignSettings().headings + 4
+    assert error < 0.02 and angle < 2.0
+    # The hypotheses themselves: upright, one of them near the truth before any LM step.
+    starts = two_point_starts(m, truth.s, AlignSettings(two_point_starts=4))
+    assert 2 <= len(starts) <= 4
+    assert min(np.linalg.norm(t - truth.t) for _, t in starts) < 0.05
+    assert all(np.allclose(R @ [0, 1, 0], [0, 0, 1], atol=1e-6) for R, _ in starts)
+    # Correspondences that cannot agree (a single scan point) give no hypothesis.
+    lone = ModelCorrespondences(scan[:1], heat[:1], np.tile(truth.s, (1, 1)), np.ones(1))
+    assert two_point_starts(lone, truth.s, AlignSettings(two_point_starts=4)) == []
 
 
 def test_one_model_in_two_places_and_models_solved_together():
