@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .cad_df import DF_DIM, DF_GRID2WORLD, DF_VOXEL
+from .cad_df import DF_DIM, DF_GRID2WORLD, DF_VOXEL, cad_to_df_grid
 from .geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat
 
 # CAD frame (+Y up) to scan frame (+Z up), the rotation of an upright object at heading 0.
@@ -237,7 +237,7 @@ def heatmap_peaks(heatmaps: np.ndarray, count: int, radius: int = 2, floor: floa
 
 def _heat_at(heatmaps: np.ndarray, peaks: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Heatmap values (relative to each peak) at CAD points x (H, N, 3) of the N heatmaps, nearest voxel."""
-    ijk = np.rint((x - DF_GRID2WORLD[:3, 3]) / DF_VOXEL).astype(np.int64)
+    ijk = np.rint(cad_to_df_grid(x)).astype(np.int64)
     inside = np.all((ijk >= 0) & (ijk < DF_DIM), axis=-1)
     ijk = np.where(inside[..., None], ijk, 0)
     n = np.broadcast_to(np.arange(heatmaps.shape[0]), inside.shape)
