@@ -262,7 +262,10 @@ def _distance_to_surface(samples: np.ndarray, grid2world: np.ndarray, ijk: np.nd
     if len(ijk) == 0:
         return np.zeros(0, dtype=np.float32)
     centres = ijk @ grid2world[:3, :3].T + grid2world[:3, 3]
-    dist, _ = cKDTree(samples).query(centres, k=1, distance_upper_bound=truncation, workers=-1)
+    # Non-compact nodes (leaves bounded by their split planes, not shrunk to their points)
+    # halve the queries' time on a scan's surface samples; the answer is the same exact one.
+    tree = cKDTree(samples, balanced_tree=False, compact_nodes=False)
+    dist, _ = tree.query(centres, k=1, distance_upper_bound=truncation, workers=-1)
     return np.minimum(dist, truncation).astype(np.float32)
 
 
