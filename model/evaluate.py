@@ -14,6 +14,7 @@ import torch
 from ..core.categories import benchmark_class
 from ..core.datasets import Dataset
 from .metrics import CorrespondenceMetrics
+from .network import inference_copy
 from .samples import SampleSettings, iterate_samples, make_samples
 from .train import stack_samples
 from .weights import load_weights
@@ -47,6 +48,7 @@ def evaluate_correspondences(samples: str | Path, weights: str | Path | None = N
     benchmark class's CAD models (its positives against the negatives that pair a scan point
     with one of its models), which shows the classes the network does not carry to unseen models."""
     net, info = load_weights(weights)
+    net = inference_copy(net)
     metrics = CorrespondenceMetrics()
     per_class: dict[str, CorrespondenceMetrics] = {}
     items, classes = [], []

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..core.scan_sdf import ScanSDF
-from .network import CorrespondenceNet, heatmap_from_logits
+from .network import CorrespondenceNet, heatmap_from_logits, inference_copy
 from .samples import scan_crop
 from .weights import load_weights
 
@@ -47,9 +47,9 @@ def otsu_threshold(values: np.ndarray, bins: int = 64) -> float:
 
 class Predictor:
     def __init__(self, net: CorrespondenceNet | None = None, weights: str | None = None, device: str = "cpu",
-                 batch: int = 32):
-        self.net = net if net is not None else load_weights(weights, device)[0]
-        self.net.eval()
+                 batch: int = 16):
+        # A copy: the caller's network (a training run's, say) is left as it was.
+        self.net = inference_copy(net if net is not None else load_weights(weights, device)[0])
         self.device, self.batch = device, batch
 
     @torch.no_grad()

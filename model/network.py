@@ -11,6 +11,7 @@ Inputs are normalised here, so callers pass raw values: scan SDF in metres (trun
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 
 import torch
@@ -199,6 +200,36 @@ class CorrespondenceNet(nn.Module):
             out["decoded"] = decode
         out["heatmap_logits"] = self.decode(z, levels)
         return out
+
+
+def _fold_batch_norms(module: nn.Module) -> None:
+    """Fold each batch norm that follows a convolution in a Sequential into that convolution
+    (eval-mode statistics), leaving an identity in its place."""
+    for child in module.children():
+        if isinstance(child, nn.Sequential):
+            for i in range(len(child) - 1):
+                conv, norm = child[i], child[i + 1]
+                if not (isinstance(conv, (nn.Conv3d, nn.ConvTranspose3d)) and isinstance(norm, nn.BatchNorm3d)):
+                    continue
+                factor = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+                # A convolution's weight is (out, in, k...), a transposed one's (in, out, k...).
+                shape = [1] * conv.weight.dim()
+                shape[0 if isinstance(conv, nn.Conv3d) else 1] = -1
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
+                conv.weight = nn.Parameter(conv.weight * factor.view(shape))
+                conv.bias = nn.Parameter((bias - norm.running_mean) * factor + norm.bias)
+                child[i + 1] = nn.Identity()
+        _fold_batch_norms(child)
+
+
+@torch.no_grad()
+def inference_copy(net: CorrespondenceNet) -> CorrespondenceNet:
+    """An eval-mode copy of ``net`` that computes the same outputs faster on a CPU: batch norms
+    folded into their convolutions, weights in the channels-last 3D layout (oneDNN's fast
+    path: the decoder's 32^3 layers run about twice as fast as in the default layout)."""
+    fast = copy.deepcopy(net).eval()
+    _fold_batch_norms(fast)
+    return fast.to(memory_format=torch.channels_last_3d)
 
 
 def heatmap_from_logits(logits: torch.Tensor) -> torch.Tensor:

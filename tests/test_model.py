@@ -11,7 +11,7 @@ from scan2cad.model import weights as weights_io
 from scan2cad.model.inference import Predictor, otsu_threshold
 from scan2cad.model.losses import correspondence_loss
 from scan2cad.model.metrics import CorrespondenceMetrics
-from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, multiply_adds
+from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, inference_copy, multiply_adds
 from scan2cad.model.samples import SampleStore, draw_stretch, stretch_cad
 from scan2cad.model.train import TrainSettings, _balanced_plan, _batches, train
 
@@ -32,6 +32,23 @@ def test_network_shapes_and_published_feature_sizes(name):
 def test_small_is_cheaper_than_paper():
     small, paper = multiply_adds(CONFIGS["small"]), multiply_adds(CONFIGS["paper"])
     assert sum(small.values()) * 4 < sum(paper.values())
+
+
+def test_the_inference_copy_computes_what_the_network_computes_and_leaves_it_alone():
+    torch.manual_seed(1)
+    net = CorrespondenceNet(CONFIGS["small"]).eval()
+    norms = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+    for m in norms:  # trained-looking statistics, so that a wrong fold shows
+        m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.2, 3.0)
+        m.weight.data.uniform_(0.5, 1.5), m.bias.data.uniform_(-0.3, 0.3)
+    fast = inference_copy(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm3d) for m in fast.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm3d) for m in net.modules()) == len(norms)
+    scan, cad = torch.randn(3, 64, 64, 64) * 0.1, torch.rand(3, 32, 32, 32) * 5
+    with torch.no_grad():
+        want, got = net(scan, cad), fast(scan, cad)
+    for key in ("compat_logit", "scale", "heatmap_logits"):
+        assert torch.allclose(want[key], got[key], atol=1e-4, rtol=1e-4), key
 
 
 def _batch(n=4, positives=2):
