@@ -27,7 +27,7 @@ from .geometry import SYM_NONE
 from .keypoints import HarrisSettings, harris_keypoints
 from .meshes import cad_box, load_cad_mesh
 from .pruning import PruneSettings, cad_surface_points, prune
-from .refinement import RefineSettings, refine_on_scan, shortlist
+from .refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from .results import Alignment, AlignmentResult
 from .scan_sdf import ScanSDF, load_scan_sdf
 
@@ -149,12 +149,16 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     candidates = align_models(per_model, settings.align)
     done("alignment")
 
+    r = settings.refine
+    candidates = [candidates[i] for i in distinct([c.model for c in candidates], [c.pose for c in candidates],
+                                                  [c.support for c in candidates], [c.energy for c in candidates],
+                                                  r.copy_metres, r.copy_degrees, r.copy_scale)]
     candidates = [candidates[i] for i in shortlist([c.model for c in candidates], [c.support for c in candidates],
-                                                   [c.energy for c in candidates], settings.refine.max_candidates)]
+                                                   [c.energy for c in candidates], r.max_candidates)]
 
     surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
     models = [c.model for c in candidates]
-    poses = refine_on_scan(scan, [c.pose for c in candidates], models, surfaces, settings.refine)
+    poses = refine_on_scan(scan, [c.pose for c in candidates], models, surfaces, r)
     done("refinement")
 
     kept, fits = prune(scan, [p.matrix() for p in poses], models, surfaces, [(c.center, c.bbox) for c in cads],

@@ -39,15 +39,21 @@ class RefineSettings:
     points: int = 600           # CAD surface points per candidate (a fixed sample of its surface)
     scale_prior: float = 1.0    # weight of the pull towards the heatmap scale (0.1 and 10 did worse)
     chunk: int = 512            # candidates solved at once, which bounds the memory
+    # Candidates of one model this close to a better one are dropped before refining (see
+    # distinct); 0 metres keeps them all.
+    copy_metres: float = 0.02
+    copy_degrees: float = 2.0
+    copy_scale: float = 0.02
 
 
 class _ScanVolume:
-    """The scan SDF and its observed mask as one (1, 2, D, H, W) tensor for trilinear look-ups."""
+    """The scan SDF and its observed mask as (1, 1, D, H, W) tensors for trilinear look-ups."""
 
     def __init__(self, scan: ScanSDF):
         observed = scan.known & (scan.sdf > -scan.truncation + 1e-4)
         sdf = np.where(scan.known, scan.sdf, -scan.truncation).astype(np.float32)
-        self.volume = torch.from_numpy(np.stack([sdf, observed.astype(np.float32)]))[None]
+        self.sdf = torch.from_numpy(sdf)[None, None]
+        self.observed = torch.from_numpy(observed.astype(np.float32))[None, None]
         inv = np.linalg.inv(scan.grid2world)
         self.world_to_grid = torch.from_numpy(inv[:3, :3].T.copy()).float(), torch.from_numpy(inv[:3, 3]).float()
         self.shape = torch.tensor(scan.shape, dtype=torch.float32)
@@ -58,13 +64,17 @@ class _ScanVolume:
         gradient in y (N, K, 3) and the observed mask (N, K)."""
         A, b = self.world_to_grid
         v = (y @ A + b)[:, :, None] + CENTRAL_DIFFERENCES                        # (N, K, 7, 3)
-        grid = (2 * v / (self.shape - 1) - 1).flip(-1).reshape(1, -1, 1, 1, 3)  # (x, y, z) = (k, j, i)
-        look = F.grid_sample(self.volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        look = look[0, :, :, 0, 0].reshape(2, *v.shape[:3])
+        grid = (2 * v / (self.shape - 1) - 1).flip(-1)                          # (x, y, z) = (k, j, i)
+        # The mask is needed at the points only, the distance at the points and their six
+        # neighbours: two look-ups instead of both channels at all seven (a third less time).
+        sdf = F.grid_sample(self.sdf, grid.reshape(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
+                            align_corners=True).reshape(v.shape[:3])
+        mask = F.grid_sample(self.observed, grid[:, :, :1].reshape(1, -1, 1, 1, 3), mode="bilinear",
+                             padding_mode="zeros", align_corners=True).reshape(v.shape[:2])
         # Fully inside observed space only: a look-up that mixes in unknown voxels is unreliable.
-        seen = (look[1, ..., 0] > 0.99).float()
-        r = seen * look[0, ..., 0] / self.truncation
-        grad = seen[..., None] * (look[0, ..., 2::2] - look[0, ..., 1::2]) / (self.voxel * self.truncation)
+        seen = (mask > 0.99).float()
+        r = seen * sdf[..., 0] / self.truncation
+        grad = seen[..., None] * (sdf[..., 2::2] - sdf[..., 1::2]) / (self.voxel * self.truncation)
         return r, grad, seen
 
 
@@ -110,6 +120,33 @@ def _solve(vol: _ScanVolume, X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, 
         cost = torch.where(better, cost_new, cost)
         mu = torch.where(better, mu / 3, mu * 4).clamp(1e-6, 1e6)
     return R, t, logs
+
+
+def distinct(models: list[int], poses: list[Pose], supports: list[int], energies: list[float],
+             translation: float = 0.02, degrees: float = 2.0, scale: float = 0.02) -> list[int]:
+    """Indices (in input order) of the candidates left when, of each group of near-copies (the
+    same model within ``translation`` metres, ``degrees`` and a ``scale`` share on every axis),
+    only the best is kept (most heatmap support, then lowest energy). Restarts often converge
+    to one pose (on bench room scene0010_00, 193 of 607 candidates were such copies), and the
+    refinement would move every copy to the same place at the same cost."""
+    order = sorted(range(len(models)), key=lambda i: (-supports[i], energies[i]))
+    t = np.array([p.t for p in poses]).reshape(-1, 3)
+    q = np.array([p.q for p in poses]).reshape(-1, 4)
+    logs = np.log(np.array([p.s for p in poses]).reshape(-1, 3))
+    if translation <= 0:
+        return list(range(len(models)))
+    cos_half = np.cos(np.radians(degrees) / 2)
+    kept: dict[int, list[int]] = {}
+    for i in order:
+        others = kept.setdefault(models[i], [])
+        if others:
+            near = ((np.linalg.norm(t[others] - t[i], axis=1) <= translation)
+                    & (np.abs(q[others] @ q[i]) >= cos_half)
+                    & (np.abs(logs[others] - logs[i]).max(1) <= np.log1p(scale)))
+            if near.any():
+                continue
+        others.append(i)
+    return sorted(i for group in kept.values() for i in group)
 
 
 def shortlist(models: list[int], supports: list[int], energies: list[float], budget: int) -> list[int]:

@@ -16,7 +16,7 @@ from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan, prune
-from scan2cad.core.refinement import RefineSettings, refine_on_scan, shortlist
+from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
 
@@ -224,6 +224,22 @@ def test_shortlist_keeps_everything_within_budget_and_else_each_models_best():
     assert shortlist(models, supports, energies, 4) == [1, 3, 5, 6]
     # 3 a model: model 0's tie at support 3 goes to the lower energy (index 2).
     assert shortlist(models, supports, energies, 6) == [1, 2, 3, 4, 5, 6]
+
+
+def test_distinct_drops_the_worse_of_near_copies_of_one_model_only():
+    def pose(x, yaw_deg=0.0, s=1.0):
+        half = np.radians(yaw_deg) / 2
+        return Pose(np.array([x, 0.0, 0.0]), np.array([np.cos(half), 0, 0, np.sin(half)]), np.full(3, s))
+
+    poses = [pose(0.0), pose(0.01), pose(0.0, yaw_deg=1.0), pose(0.0, s=1.01),  # copies of the first
+             pose(0.05), pose(0.0, yaw_deg=5.0), pose(0.0, s=1.05),             # apart in one figure each
+             pose(0.0)]                                                          # the same pose, another model
+    models = [0, 0, 0, 0, 0, 0, 0, 1]
+    supports = [5, 9, 5, 5, 1, 1, 1, 1]
+    energies = [1.0, 2.0, 0.5, 3.0, 1.0, 1.0, 1.0, 1.0]
+    # Index 1 has the most support, so it stands for the copies 0, 2 and 3.
+    assert distinct(models, poses, supports, energies) == [1, 4, 5, 6, 7]
+    assert distinct(models, poses, supports, energies, translation=0) == list(range(8))
 
 
 def _scene_cads(data):
