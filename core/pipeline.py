@@ -149,16 +149,16 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     candidates = align_models(per_model, settings.align)
     done("alignment")
 
-    r = settings.refine
+    refine = settings.refine
     candidates = [candidates[i] for i in distinct([c.model for c in candidates], [c.pose for c in candidates],
                                                   [c.support for c in candidates], [c.energy for c in candidates],
-                                                  r.copy_metres, r.copy_degrees, r.copy_scale)]
+                                                  refine.copy_metres, refine.copy_degrees, refine.copy_scale)]
     candidates = [candidates[i] for i in shortlist([c.model for c in candidates], [c.support for c in candidates],
-                                                   [c.energy for c in candidates], r.max_candidates)]
+                                                   [c.energy for c in candidates], refine.max_candidates)]
 
     surfaces = [cad_surface_points(c.df, settings.prune.surface_level) for c in cads]
     models = [c.model for c in candidates]
-    poses = refine_on_scan(scan, [c.pose for c in candidates], models, surfaces, r)
+    poses = refine_on_scan(scan, [c.pose for c in candidates], models, surfaces, refine)
     done("refinement")
 
     kept, fits = prune(scan, [p.matrix() for p in poses], models, surfaces, [(c.center, c.bbox) for c in cads],

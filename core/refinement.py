@@ -129,12 +129,12 @@ def distinct(models: list[int], poses: list[Pose], supports: list[int], energies
     only the best is kept (most heatmap support, then lowest energy). Restarts often converge
     to one pose (on bench room scene0010_00, 193 of 607 candidates were such copies), and the
     refinement would move every copy to the same place at the same cost."""
+    if translation <= 0:
+        return list(range(len(models)))
     order = sorted(range(len(models)), key=lambda i: (-supports[i], energies[i]))
     t = np.array([p.t for p in poses]).reshape(-1, 3)
     q = np.array([p.q for p in poses]).reshape(-1, 4)
     logs = np.log(np.array([p.s for p in poses]).reshape(-1, 3))
-    if translation <= 0:
-        return list(range(len(models)))
     cos_half = np.cos(np.radians(degrees) / 2)
     kept: dict[int, list[int]] = {}
     for i in order:
