@@ -262,7 +262,8 @@ def _heat_at(heatmaps: np.ndarray, peaks: np.ndarray, x: np.ndarray) -> np.ndarr
     return np.where(inside, heatmaps[n, ijk[..., 0], ijk[..., 1], ijk[..., 2]] / peaks[n], 0.0)
 
 
-def two_point_starts(m: ModelCorrespondences, scale: np.ndarray, settings: AlignSettings) -> list[tuple]:
+def two_point_starts(m: ModelCorrespondences, scale: np.ndarray, settings: AlignSettings,
+                     peaks: list[np.ndarray] | None = None) -> list[tuple]:
     """Upright poses from two correspondences at once: scan points p_j, p_k and CAD points c_a,
     c_b (peaks of their heatmaps) fix the heading and the translation when the two differences
     agree in height and horizontal length (within the tolerance) and the points lie at least
@@ -272,13 +273,18 @@ def two_point_starts(m: ModelCorrespondences, scale: np.ndarray, settings: Align
 
     Why: the single-point starts try four fixed headings and one peak per heatmap; on unseen
     models the true point is often a lower peak, and a heading between the four must be found
-    by the LM on blurred heatmaps."""
+    by the LM on blurred heatmaps.
+
+    ``peaks``: each pair's heatmap peaks, pairs by compatibility (best first), when the caller
+    has them already (:func:`_starts` finds them once for both kinds of start)."""
     order = np.argsort(-m.compatibility, kind="stable")[:settings.two_point_pairs]
     if len(order) < 2:
         return []
     heat = np.asarray(m.heatmaps[order], dtype=np.float32)
     tops = heat.reshape(len(order), -1).max(1).clip(1e-12)
-    peaks = heatmap_peaks(heat, settings.two_point_peaks)
+    if peaks is None:
+        peaks = heatmap_peaks(heat, settings.two_point_peaks)
+    peaks = [p[:settings.two_point_peaks] for p in peaks[:len(order)]]
     # One row per (pair, peak): its scan point and its CAD point turned upright at heading 0.
     point = np.concatenate([np.repeat(m.points[j][None], len(ps), 0) for j, ps in zip(order, peaks)])
     cad = np.concatenate([(scale * ps) @ UPRIGHT.T for ps in peaks])
@@ -322,14 +328,19 @@ def _starts(models: list[ModelCorrespondences], settings: AlignSettings):
     rotations = _yaw(headings) @ UPRIGHT
     per_model = []
     for m in models:
-        order = np.argsort(-m.compatibility, kind="stable")[:settings.max_restarts]
+        ranked = np.argsort(-m.compatibility, kind="stable")
         scale = np.median(m.scales, axis=0)
         scale = np.where(scale > 0.05, scale, 1.0)    # the network does not force positive scales
-        peaks = heatmap_peaks(m.heatmaps[order], settings.peaks)
-        starts = [(Rh, m.points[j] - Rh @ (scale * peak)) for j, points in zip(order, peaks) for peak in points
-                  for Rh in rotations]
-        if settings.two_point_starts:
-            starts += two_point_starts(m, scale, settings)
+        # The peaks of both kinds of start at once: the best pairs' heatmaps, as many peaks as
+        # either kind uses (each list is best first, so fewer are its head).
+        two_point = settings.two_point_starts > 0
+        wanted = max(settings.max_restarts, settings.two_point_pairs if two_point else 0)
+        peaks = heatmap_peaks(m.heatmaps[ranked[:wanted]],
+                              max(settings.peaks, settings.two_point_peaks if two_point else 0))
+        starts = [(Rh, m.points[j] - Rh @ (scale * peak)) for j, points in zip(ranked[:settings.max_restarts], peaks)
+                  for peak in points[:settings.peaks] for Rh in rotations]
+        if two_point:
+            starts += two_point_starts(m, scale, settings, peaks)
         per_model.append((scale, starts))
     k = max(len(starts) for _, starts in per_model)
     R = np.zeros((len(models), k, 3, 3))
