@@ -232,6 +232,27 @@ def transform_points(M: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ M[:3, :3].T + M[:3, 3]
 
 
+def affine_inverse(M: np.ndarray) -> np.ndarray:
+    """The inverse of a 4x4 affine matrix in closed form (the adjugate of its 3x3 part).
+
+    Why not ``np.linalg.inv``: OpenBLAS hands even a 4x4 inverse to its threads, and on two
+    busy cores (torch's OpenMP threads, other work) waking them took 1.5 ms a call against
+    4 us with one thread (2026-12-17): most of the pruning stage's time."""
+    M = np.asarray(M, dtype=np.float64)
+    (a, b, c), (d, e, f), (g, h, i) = M[:3, :3].tolist()
+    # The cofactors, transposed: rows are the cross products of the columns' pairs.
+    rows = np.array([[e * i - f * h, c * h - b * i, b * f - c * e],
+                     [f * g - d * i, a * i - c * g, c * d - a * f],
+                     [d * h - e * g, b * g - a * h, a * e - b * d]])
+    det = a * rows[0, 0] + b * rows[1, 0] + c * rows[2, 0]
+    if not abs(det) > 1e-300:
+        raise ValueError("the matrix is singular (a zero scale)")
+    inverse = np.eye(4)
+    inverse[:3, :3] = rows / det
+    inverse[:3, 3] = -inverse[:3, :3] @ M[:3, 3]
+    return inverse
+
+
 def translation_matrix(t) -> np.ndarray:
     M = np.eye(4)
     M[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)

@@ -31,10 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import map_coordinates
-from scipy.spatial import cKDTree
 
 from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
-from .geometry import transform_points
+from .geometry import affine_inverse, transform_points
 from .scan_sdf import ScanSDF
 
 
@@ -83,12 +82,26 @@ def fit_in_scan(scan: ScanSDF, surface_cad: np.ndarray, pose_matrix: np.ndarray,
 
 
 class ScanSurface:
-    """The observed surface voxels of a scan (centres, scan frame), for :func:`explained_share`."""
+    """The observed surface voxels of a scan, for :func:`explained_share`, looked up by box."""
 
     def __init__(self, scan: ScanSDF):
-        self.points = scan.grid_to_world(scan.surface_voxels())
-        self.tree = cKDTree(self.points) if len(self.points) else None
+        self.scan = scan
+        self.mask = scan.known & (np.abs(scan.sdf) <= scan.voxel)   # scan.surface_voxels(), as a grid
         self.voxel = scan.voxel
+
+    def points_near(self, corners: np.ndarray) -> np.ndarray:
+        """Centres (scan frame) of the surface voxels in the grid-aligned box around ``corners``
+        (a slice of the grid: a KD-tree's ball query and its index list cost ten times more)."""
+        grid = self.scan.world_to_grid(corners)
+        lo = np.maximum(np.floor(grid.min(0)).astype(int), 0)
+        hi = np.minimum(np.ceil(grid.max(0)).astype(int) + 1, self.mask.shape)
+        if np.any(hi <= lo):
+            return np.zeros((0, 3))
+        ijk = np.argwhere(self.mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]) + lo
+        return self.scan.grid_to_world(ijk)
+
+
+_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
 def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, half_extents: np.ndarray,
@@ -96,19 +109,16 @@ def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, ha
     """Of the scan's surface voxels inside the posed CAD box (``fit_distance`` scan voxels in
     from its faces), the share within ``fit_distance`` scan voxels of the CAD surface (its
     32^3 distance field, trilinear)."""
-    if surface.tree is None:
+    center = np.asarray(center, dtype=np.float64)
+    half = np.asarray(half_extents, dtype=np.float64)
+    near = surface.points_near(transform_points(pose_matrix, center + _BOX_CORNERS * half))
+    if not len(near):
         return 0.0
-    centre = transform_points(pose_matrix, np.asarray(center, dtype=np.float64)[None])[0]
-    reach = float(np.linalg.norm(pose_matrix[:3, :3] @ np.asarray(half_extents)))
-    near = surface.tree.query_ball_point(centre, reach)
-    if not near:
-        return 0.0
-    local = transform_points(np.linalg.inv(pose_matrix), surface.points[near])
+    local = transform_points(affine_inverse(pose_matrix), near)
     # Only the box's inside, a fit distance in from each face: the floor under a table, the
     # wall behind a cabinet and the desk under a screen lie on the faces, belong to no model
     # and would count against every one.
     scale = np.linalg.norm(pose_matrix[:3, :3], axis=0)
-    half = np.asarray(half_extents, dtype=np.float64)
     inner = np.maximum(half - fit_distance * surface.voxel / scale, 0.5 * half)
     local = local[np.all(np.abs(local - center) <= inner, axis=1)]
     if not len(local):

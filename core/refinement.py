@@ -28,7 +28,7 @@ import torch
 from torch.nn import functional as F
 
 from .alignment import CENTRAL_DIFFERENCES
-from .geometry import Pose, matrix_to_quat
+from .geometry import Pose, affine_inverse, matrix_to_quat
 from .scan_sdf import ScanSDF
 
 
@@ -54,7 +54,7 @@ class _ScanVolume:
         sdf = np.where(scan.known, scan.sdf, -scan.truncation).astype(np.float32)
         self.sdf = torch.from_numpy(sdf)[None, None]
         self.observed = torch.from_numpy(observed.astype(np.float32))[None, None]
-        inv = np.linalg.inv(scan.grid2world)
+        inv = affine_inverse(scan.grid2world)
         self.world_to_grid = torch.from_numpy(inv[:3, :3].T.copy()).float(), torch.from_numpy(inv[:3, 3]).float()
         self.shape = torch.tensor(scan.shape, dtype=torch.float32)
         self.voxel, self.truncation = scan.voxel, scan.truncation
@@ -193,7 +193,7 @@ def refine_on_scan(scan: ScanSDF, poses: list[Pose], models: list[int], surfaces
             t = torch.from_numpy(np.stack([poses[i].t for i in idx])).float()
             logs = torch.from_numpy(np.log(np.stack([poses[i].s for i in idx]))).float()
             R, t, logs = _solve(vol, X, R, t, logs, settings)
+            quats, t, scales = matrix_to_quat(R.double().numpy()), t.double().numpy(), np.exp(logs.double().numpy())
             for j, i in enumerate(idx):
-                out[i] = Pose(t[j].double().numpy(), matrix_to_quat(R[j].double().numpy()),
-                              np.exp(logs[j].double().numpy()))
+                out[i] = Pose(t[j], quats[j], scales[j])
     return out

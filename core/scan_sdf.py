@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .fusion import TRUNCATION, VOXEL, Camera, DepthRenderer
+from .geometry import affine_inverse
 from .meshes import MeshData, load_scan_mesh
 from .voxels import VoxelGrid, read_voxel_grid
 
@@ -47,7 +48,7 @@ class ScanSDF:
 
     def world_to_grid(self, points: np.ndarray) -> np.ndarray:
         """Continuous voxel coordinates of scan-frame points (N, 3)."""
-        inv = np.linalg.inv(self.grid2world)
+        inv = affine_inverse(self.grid2world)
         return np.asarray(points, dtype=np.float64) @ inv[:3, :3].T + inv[:3, 3]
 
     def grid_to_world(self, ijk: np.ndarray) -> np.ndarray:

@@ -31,6 +31,21 @@ def test_trs_matrix_round_trip(t, q, s):
     assert np.allclose(g.Pose(t2, q2, s2).matrix(), M, atol=1e-9)
 
 
+@given(vec3, quats, scales, arrays(np.float64, (3, 3), elements=st.floats(-0.3, 0.3, allow_nan=False)))
+def test_affine_inverse_inverts_any_invertible_affine(t, q, s, shear):
+    M = g.trs_to_matrix(t, g.quat_normalize(q), s)
+    M[:3, :3] += shear * s.min()          # a sheared matrix too: the inverse is not only TRS
+    if abs(np.linalg.det(M[:3, :3])) < 1e-3 * np.prod(s):
+        return
+    assert np.allclose(g.affine_inverse(M) @ M, np.eye(4), atol=1e-7)
+    assert np.allclose(g.affine_inverse(M), np.linalg.inv(M), rtol=1e-7, atol=1e-7)
+
+
+def test_affine_inverse_rejects_a_singular_matrix():
+    with pytest.raises(ValueError, match="singular"):
+        g.affine_inverse(np.diag([1.0, 0.0, 1.0, 1.0]))
+
+
 @given(vec3, quats, scales, arrays(np.float64, (5, 3), elements=finite))
 def test_pose_applies_scale_then_rotation_then_translation(t, q, s, pts):
     pose = g.Pose(t, g.quat_normalize(q), s)
