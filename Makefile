@@ -38,14 +38,15 @@ PLATFORMS ?= linux-x64
 extension: $(STAMP)
 	$(BIN)/scan2cad extension --out dist $(foreach p,$(PLATFORMS),--platform $(p))
 
-# The shipped network weights (model/weights/), from nothing, in 1.3 to 2 hours on 2 cores: a
-# 40-scene synthetic dataset (CAD library seed 1), its training and validation samples (11 to
-# 19 minutes together), and a training run of 7000 steps with stretched CAD copies (66 to about
-# 95 minutes; the 2-core host's speed varies between days). See model/README.md for the
-# figures of the shipped run.
+# The shipped network weights (model/weights/), from nothing, in about 1.5 to 2.5 hours on 2
+# cores: a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
+# and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), and a
+# training run of 7000 steps with stretched CAD copies (0.60 s a step alone on the 2026-12-17
+# host, about 70 minutes; the 2-core host's speed varies between days). See model/README.md
+# for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
-	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 40 --seed 1 --no-vox
+	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/val_samples --split val
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
