@@ -91,7 +91,8 @@ class ScanSurface:
 
     def points_near(self, corners: np.ndarray) -> np.ndarray:
         """Centres (scan frame) of the surface voxels in the grid-aligned box around ``corners``
-        (a slice of the grid: a KD-tree's ball query and its index list cost ten times more)."""
+        (a slice of the grid: on the demo room about half the time of a KD-tree's ball query
+        and the index list it returns)."""
         grid = self.scan.world_to_grid(corners)
         lo = np.maximum(np.floor(grid.min(0)).astype(int), 0)
         hi = np.minimum(np.ceil(grid.max(0)).astype(int) + 1, self.mask.shape)
