@@ -107,7 +107,8 @@ def _cmd_train(args) -> int:
                              positives=args.positives, stretch=args.stretch, seed=args.seed, pretrain_steps=args.pretrain_steps,
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
-                             validate_every=args.validate_every, max_minutes=args.max_minutes)
+                             validate_every=args.validate_every, max_minutes=args.max_minutes,
+                             init=str(args.init) if args.init else None)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
@@ -486,6 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--init", help="start from these trained weights (a second stage: no pre-training, its own "
+                                  "learning-rate schedule)")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval-correspondences", help="heatmap F1, compatibility AP and scale error (paper Table 1)",

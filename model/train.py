@@ -15,6 +15,8 @@
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` and
   ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
+- ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
+  learning-rate schedule and a fresh optimiser) instead of from pre-training.
 """
 from __future__ import annotations
 
@@ -57,6 +59,7 @@ class TrainSettings:
     validate_every: int = 500
     val_samples: int = 600
     max_minutes: float | None = None
+    init: str | None = None       # weights file to start from (a second stage): no pre-training, a fresh optimiser
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
@@ -233,7 +236,9 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
         log(f"resumed at step {step}")
     else:
         (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
-        if settings.pretrain_steps:
+        if settings.init:
+            _start_from(net, settings, log)
+        elif settings.pretrain_steps:
             pretrain_cad_encoder(net, samples, settings.pretrain_steps, settings.seed, log)
     if settings.freeze_pretrained:
         for p in net.cad_encoder.layers[:2].parameters():
@@ -291,6 +296,16 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info
+
+
+def _start_from(net: CorrespondenceNet, settings: TrainSettings, log) -> None:
+    from .weights import load_weights
+
+    trained, info = load_weights(settings.init)
+    if trained.config.name != settings.config:
+        raise ValueError(f"{settings.init}: weights of the '{trained.config.name}' network, not '{settings.config}'")
+    net.load_state_dict(trained.state_dict())
+    log(f"started from {settings.init} ({info.get('steps', '?')} steps)")
 
 
 def _append_val(path: Path, step: int, figures: dict) -> None:

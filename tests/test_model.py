@@ -154,6 +154,23 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
         assert torch.equal(x, y), k  # the same seed, the same run
 
 
+def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_samples):
+    first = tiny_samples / "stage1"
+    train(tiny_samples / "samples", first, TrainSettings(steps=2, batch=4, pretrain_steps=0), progress=False)
+    trained, _ = weights_io.load_weights(first / "weights.pt")
+    second = tiny_samples / "stage2"
+    # Zero steps: the saved network is exactly the one it started from (no pre-training touched it).
+    train(tiny_samples / "samples", second, TrainSettings(steps=0, batch=4, pretrain_steps=5,
+                                                          init=str(first / "weights.pt")), progress=False)
+    started, _ = weights_io.load_weights(second / "weights.pt")
+    for (k, x), (_, y) in zip(trained.state_dict().items(), started.state_dict().items()):
+        assert torch.equal(x, y), k
+    assert "started from" in (second / "train.log").read_text()
+    with pytest.raises(ValueError, match="'small' network, not 'paper'"):
+        train(tiny_samples / "samples", tiny_samples / "stage2_paper",
+              TrainSettings(config="paper", steps=0, batch=4, init=str(first / "weights.pt")), progress=False)
+
+
 def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     store = SampleStore(tiny_samples / "samples")
     whole = _batches(store, 4, 0, True, True)
