@@ -40,9 +40,10 @@ extension: $(STAMP)
 
 # The shipped network weights (model/weights/), from nothing, in about 1.5 to 2.5 hours on 2
 # cores: a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
-# and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), and a
+# and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), a
 # training run of 7000 steps with stretched CAD copies (0.60 s a step alone on the 2026-12-17
-# host, about 70 minutes; the 2-core host's speed varies between days). See model/README.md
+# host, about 70 minutes; the 2-core host's speed varies between days) and a second stage of
+# 1000 steps from its weights at half the learning rate (10.6 minutes). See model/README.md
 # for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
@@ -51,8 +52,12 @@ weights: $(STAMP)
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/val_samples --split val
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
 		--out $(WEIGHTS_WORK)/run --config small --steps 7000 --positives 10 --stretch 0.25 --validate-every 1000
-	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run/weights.pt model/weights/scan2cad_small.pt
+	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
+		--out $(WEIGHTS_WORK)/run2 --config small --steps 1000 --lr 5e-4 --seed 1 --positives 10 --stretch 0.25 \
+		--validate-every 1000 --init $(WEIGHTS_WORK)/run/weights.pt
+	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run2/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
+	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
 
 clean:
 	rm -rf out dist build .pytest_cache
