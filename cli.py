@@ -108,7 +108,7 @@ def _cmd_train(args) -> int:
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
-                             init=str(args.init) if args.init else None)
+                             init=args.init)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")

@@ -37,7 +37,7 @@ from .losses import LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
 from .network import CONFIGS, CadDecoder, CorrespondenceNet
 from .samples import SampleStore, draw_stretch, iterate_samples
-from .weights import save_weights
+from .weights import load_weights, save_weights
 
 
 @dataclass
@@ -299,11 +299,12 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
 
 
 def _start_from(net: CorrespondenceNet, settings: TrainSettings, log) -> None:
-    from .weights import load_weights
-
     trained, info = load_weights(settings.init)
-    if trained.config.name != settings.config:
-        raise ValueError(f"{settings.init}: weights of the '{trained.config.name}' network, not '{settings.config}'")
+    # The whole configuration, not its name: a changed 'small' would otherwise fail in
+    # load_state_dict with a list of tensor shapes.
+    if trained.config != net.config:
+        raise ValueError(f"{settings.init}: weights of the '{trained.config.name}' network as it was saved, "
+                         f"not this run's '{settings.config}'")
     net.load_state_dict(trained.state_dict())
     log(f"started from {settings.init} ({info.get('steps', '?')} steps)")
 

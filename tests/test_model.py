@@ -166,7 +166,7 @@ def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_sam
     for (k, x), (_, y) in zip(trained.state_dict().items(), started.state_dict().items()):
         assert torch.equal(x, y), k
     assert "started from" in (second / "train.log").read_text()
-    with pytest.raises(ValueError, match="'small' network, not 'paper'"):
+    with pytest.raises(ValueError, match="'small' network as it was saved, not this run's 'paper'"):
         train(tiny_samples / "samples", tiny_samples / "stage2_paper",
               TrainSettings(config="paper", steps=0, batch=4, init=str(first / "weights.pt")), progress=False)
 
