@@ -464,7 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train the 3D CNN (heatmap, compatibility, scale) on shards of 'scan2cad samples'. "
                                    "Shows progress, checkpoints, resumes when rerun with the same --out, logs losses and "
                                    "validation figures as CSV and plots them (curves.png).")
-    p.add_argument("--data", required=True, help="training samples folder")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="training samples folder, or several (say, one per CAD library) drawn from together")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs, weights.pt)")
     p.add_argument("--val", help="validation samples folder (figures every --validate-every steps)")
     p.add_argument("--config", default="small", choices=["small", "paper"], help="network size (default small)")

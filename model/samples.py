@@ -17,14 +17,16 @@ negatives are 1 : 2.
 Storage: one compressed shard per scan (``<id_scan>.npz``: crops quantised to int8 in
 units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the distance
 fields of every model the shards refer to, so a DF is stored once, not per sample.
-:class:`SampleStore` holds them in memory for training, :func:`iterate_samples` streams them
+:class:`SampleStore` holds them in memory (compressed) for training, from one folder or several, :func:`iterate_samples` streams them
 back for evaluation.
 """
 from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+import zlib
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -298,46 +300,81 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
 
 # --------------------------------------------------------------------------- reading back
 class SampleStore:
-    """Every sample of a samples folder held in memory (int8 crops: 256 KiB a sample), so
-    training can draw batches uniformly from all scans at once. A stream that reads a few
+    """Every sample of one or several samples folders held in memory, so training can draw
+    batches uniformly from all scans (and all CAD libraries) at once. A stream that reads a few
     shards at a time sees one handful of scans for hundreds of steps, and the network then
-    fits those scans instead of the task (measured: losses rising and falling with that period)."""
+    fits those scans instead of the task (measured: losses rising and falling with that period).
 
-    def __init__(self, folder: str | Path, max_gib: float = 16.0):
-        folder = Path(folder)
-        with np.load(folder / "cads.npz") as c:
-            self.keys = [str(k) for k in c["keys"]]
-            self.dfs, self.syms, self.centres = c["dfs"].astype(np.float32), list(c["syms"]), c["centres"]
-        index = {k: i for i, k in enumerate(self.keys)}
-        shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
-        if not shards:
-            raise FileNotFoundError(f"{folder}: no sample shards")
-        counts = []
-        for path in shards:  # sizes first (one small member per shard), so crops are copied once
-            with np.load(path) as z:
-                counts.append(len(z["label"]))
-        total = sum(counts)
-        need = total * PADDED ** 3 / 2 ** 30
-        if need > max_gib:
-            raise MemoryError(f"{folder}: the samples need {need:.1f} GiB in memory, more than {max_gib} GiB; "
-                              "train on fewer scans or raise the limit")
-        self.crops = np.empty((total, PADDED, PADDED, PADDED), dtype=np.int8)
-        parts: dict[str, list] = {k: [] for k in ("cad", "kp_cad", "scale", "label", "kind", "truncation")}
-        start = 0
-        for path, n in zip(shards, counts):
-            with np.load(path) as z:
-                self.crops[start:start + n] = z["crops"]
-                parts["cad"].append(np.array([index[str(k)] for k in z["cad_key"]], dtype=np.int32))
-                for k in ("kp_cad", "scale", "label", "kind"):
-                    parts[k].append(z[k])
-                parts["truncation"].append(np.full(n, float(z["truncation"]), dtype=np.float32))
-            start += n
+    Each distinct crop is kept once, zlib-compressed (level 1): about 50 KiB where the raw int8
+    crop takes 256 KiB, and a keypoint's crop is shared by its positive and negative pairs. So
+    a 60-scene dataset's 41,421 training samples take 1.35 GiB instead of 10.1 (loaded in 77 s
+    on 2 cores), and a crop decompresses in under a millisecond, in the prefetch thread."""
+
+    def __init__(self, folders: str | Path | Sequence[str | Path], max_gib: float = 16.0, progress: bool = False):
+        folders = [Path(folders)] if isinstance(folders, (str, Path)) else [Path(f) for f in folders]
+        if not folders:
+            raise ValueError("no samples folder given")
+        self.keys: list[str] = []
+        dfs, self.syms, centres = [], [], []
+        index: dict[str, int] = {}
+        shards = []
+        for folder in folders:
+            if not (folder / "cads.npz").is_file():
+                raise FileNotFoundError(f"{folder}: not a samples folder (no cads.npz); make one with 'scan2cad samples'")
+            with np.load(folder / "cads.npz") as c:
+                for key, df, sym, centre in zip(c["keys"], c["dfs"], c["syms"], c["centres"]):
+                    key = str(key)
+                    if key in index:  # the same model in two folders (two sample sets of one dataset)
+                        if not np.allclose(dfs[index[key]], df, atol=1e-3):
+                            raise ValueError(f"{folder}: CAD model {key} has another distance field than in an "
+                                             "earlier folder; these sample sets come from different libraries "
+                                             "that reuse an id")
+                        continue
+                    index[key] = len(self.keys)
+                    self.keys.append(key)
+                    dfs.append(df.astype(np.float32))
+                    self.syms.append(str(sym))
+                    centres.append(centre)
+            found = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
+            if not found:
+                raise FileNotFoundError(f"{folder}: no sample shards")
+            shards += found
+        self.dfs, self.centres = np.stack(dfs), np.stack(centres)
+        self._crops: list[bytes] = []
+        held = 0
+        bar = Progress(len(shards), "load samples") if progress else None
+        parts: dict[str, list] = {k: [] for k in ("crop_index", "cad", "kp_cad", "scale", "label", "kind", "truncation")}
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:  # zlib releases the GIL
+            for path in shards:
+                with np.load(path) as z:
+                    crops = z["crops"]
+                    first: dict[bytes, int] = {}
+                    crop_of = np.array([first.setdefault(c.tobytes(), len(first)) for c in crops], dtype=np.int32)
+                    unique = [crops[i] for i in np.unique(crop_of, return_index=True)[1]]
+                    parts["crop_index"].append(crop_of + len(self._crops))
+                    for packed in pool.map(lambda c: zlib.compress(c.tobytes(), 1), unique):
+                        self._crops.append(packed)
+                        held += len(packed)
+                    if held / 2 ** 30 > max_gib:
+                        raise MemoryError(f"the samples need more than {max_gib} GiB in memory; "
+                                          "train on fewer scans or folders, or raise the limit")
+                    parts["cad"].append(np.array([index[str(k)] for k in z["cad_key"]], dtype=np.int32))
+                    for k in ("kp_cad", "scale", "label", "kind"):
+                        parts[k].append(z[k])
+                    parts["truncation"].append(np.full(len(crops), float(z["truncation"]), dtype=np.float32))
+                if bar:
+                    bar.update(note=f"{held / 2 ** 30:.2f} GiB held")
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
+        self.held_bytes = held
         self._extents: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.label)
+
+    def crop(self, i: int) -> np.ndarray:
+        """Sample ``i``'s scan crop as stored (int8, 64^3)."""
+        return np.frombuffer(zlib.decompress(self._crops[self.crop_index[i]]), dtype=np.int8).reshape((PADDED,) * 3)
 
     def surface_extent(self, c: int) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) DF voxel coordinates of CAD model ``c``'s surface (voxels within one of it)."""
@@ -356,7 +393,7 @@ class SampleStore:
             df, kp_cad, scale = stretch_cad(df, kp_cad, scale, self.centres[c], stretch)
         heat = (heatmap_target(kp_cad, sym, self.centres[c]) if label
                 else np.zeros((DF_DIM,) * 3, dtype=np.float32))
-        return {"scan": dequantise(self.crops[i], float(self.truncation[i])), "cad": df, "heatmap": heat,
+        return {"scan": dequantise(self.crop(i), float(self.truncation[i])), "cad": df, "heatmap": heat,
                 "scale": scale, "label": label, "kind": int(self.kind[i]), "cad_key": self.keys[c]}
 
 

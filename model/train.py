@@ -1,8 +1,9 @@
 """Training the correspondence network: ``scan2cad train --data SAMPLES --out RUN_DIR``.
 
-- Data: the shards of ``scan2cad samples``, all held in memory and drawn from uniformly
-  (each epoch a seeded permutation), with the scan crop turned by a random multiple of 90
-  degrees about the vertical axis (an exact grid rotation; targets in CAD space do not change).
+- Data: the shards of one or several ``scan2cad samples`` folders (``--data A B``), all held in
+  memory and drawn from uniformly (each epoch a seeded permutation), with the scan crop turned
+  by a random multiple of 90 degrees about the vertical axis (an exact grid rotation; targets in
+  CAD space do not change).
   ``--positives N`` instead fills each batch with N positive samples and the rest negatives.
   ``--stretch R`` gives half the samples a CAD model stretched per axis by up to 1 + R (the scan
   unchanged, the target point and scale moved with the stretch), for more shapes than the library has.
@@ -26,6 +27,7 @@ import json
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -170,10 +172,9 @@ def evaluate_batches(net: CorrespondenceNet, batches) -> dict:
     return metrics.summary()
 
 
-def pretrain_cad_encoder(net: CorrespondenceNet, folder: Path, steps: int, seed: int, log=None) -> None:
+def pretrain_cad_encoder(net: CorrespondenceNet, distance_fields: np.ndarray, steps: int, seed: int, log=None) -> None:
     """Auto-encode the samples' CAD distance fields (MSE), so the CAD encoder starts from shape features."""
-    with np.load(folder / "cads.npz") as c:
-        dfs = torch.from_numpy(c["dfs"].astype(np.float32))
+    dfs = torch.from_numpy(np.ascontiguousarray(distance_fields, dtype=np.float32))
     decoder = CadDecoder(net.config.cad_channels[2])
     params = list(net.cad_encoder.parameters()) + list(decoder.parameters())
     opt = torch.optim.AdamW(params, lr=2e-3)
@@ -204,13 +205,17 @@ def _lr_at(step: int, settings: TrainSettings) -> float:
     return settings.lr * (0.5 ** ((step >= settings.steps // 2) + (step >= 3 * settings.steps // 4)))
 
 
-def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainSettings(),
+def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings: TrainSettings = TrainSettings(),
           val_samples: str | Path | None = None, progress: bool = True) -> dict:
-    samples, out = Path(samples), Path(out)
-    if not (samples / "cads.npz").is_file():
-        raise FileNotFoundError(f"{samples}: not a samples folder (no cads.npz); make one with 'scan2cad samples'")
+    """Train on the samples of one folder or of several (say, the rooms of several CAD
+    libraries), drawn from together."""
+    folders = [Path(samples)] if isinstance(samples, (str, Path)) else [Path(f) for f in samples]
+    out = Path(out)
     if settings.config not in CONFIGS:
         raise ValueError(f"unknown network configuration {settings.config!r}; choose from {', '.join(CONFIGS)}")
+    store = SampleStore(folders, progress=progress)
+    if len(store) < settings.batch:
+        raise ValueError(f"{', '.join(map(str, folders))}: {len(store)} samples, fewer than one batch of {settings.batch}")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
@@ -239,7 +244,7 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
         if settings.init:
             _start_from(net, settings, log)
         elif settings.pretrain_steps:
-            pretrain_cad_encoder(net, samples, settings.pretrain_steps, settings.seed, log)
+            pretrain_cad_encoder(net, store.dfs, settings.pretrain_steps, settings.seed, log)
     if settings.freeze_pretrained:
         for p in net.cad_encoder.layers[:2].parameters():
             p.requires_grad_(False)
@@ -252,9 +257,6 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
 
     # Resuming starts the batch sequence where the checkpoint left it: the same batches as an
     # uninterrupted run would see next.
-    store = SampleStore(samples)
-    if len(store) < settings.batch:
-        raise ValueError(f"{samples}: {len(store)} samples, fewer than one batch of {settings.batch}")
     stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
                                  settings.positives, settings.stretch))
     bar = Progress(settings.steps - step, "train") if progress else None
@@ -292,7 +294,7 @@ def train(samples: str | Path, out: str | Path, settings: TrainSettings = TrainS
                 log(f"stopped at step {step}: the {settings.max_minutes} minute budget is spent")
                 break
     info = {"steps": step, "train_seconds": elapsed_before + time.perf_counter() - started,
-            "settings": asdict(settings), "samples": str(samples)}
+            "settings": asdict(settings), "samples": [str(f) for f in folders]}
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info

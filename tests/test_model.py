@@ -1,5 +1,6 @@
 """The correspondence network: shapes, losses, metrics, training and resuming, weights, inference."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -182,6 +183,40 @@ def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     unrotated = _batches(store, 1, 0, False, True)
     total = sum(float(next(unrotated)[0].double().sum()) for _ in range(len(store)))
     assert total == pytest.approx(sum(float(store.sample(i)["scan"].astype(np.float64).sum()) for i in range(len(store))))
+
+
+def test_one_store_over_several_folders_keeps_every_sample_and_each_model_once(tiny_samples, tmp_path):
+    from scan2cad.model.samples import make_samples
+
+    root = tiny_samples
+    ids = [i for split in ("train", "test") for i in (root / "data" / "splits" / f"{split}.txt").read_text().split()]
+    other_scan = ids[1:2]  # the fixture's samples are of ids[0]
+    make_samples(root / "data", tmp_path / "b", other_scan, workers=1, progress=False, cache_dir=root / "cache")
+    a, b = SampleStore(root / "samples"), SampleStore(tmp_path / "b")
+    both = SampleStore([root / "samples", tmp_path / "b"])
+    assert len(both) == len(a) + len(b) and len(b) > 0
+    assert sorted(both.keys) == sorted(set(a.keys) | set(b.keys)) and len(both.dfs) == len(both.keys)
+    for i in range(0, len(b), 3):  # the second folder's samples follow the first's, unchanged
+        x, y = b.sample(i), both.sample(len(a) + i)
+        assert x["cad_key"] == y["cad_key"] and x["label"] == y["label"]
+        assert all(np.array_equal(x[k], y[k]) for k in ("scan", "cad", "heatmap", "scale"))
+    # Held compressed, each distinct crop once: far less than the raw int8 crops.
+    assert both.held_bytes < 0.4 * len(both) * 64 ** 3
+    # A model id that two libraries both use for different shapes cannot be told apart: an error.
+    shutil.copytree(tmp_path / "b", tmp_path / "c")
+    with np.load(tmp_path / "c" / "cads.npz") as z:
+        fields = {k: z[k] for k in z.files}
+    fields["dfs"] = fields["dfs"] + 1.0
+    np.savez(tmp_path / "c" / "cads.npz", **fields)
+    with pytest.raises(ValueError, match="another distance field"):
+        SampleStore([tmp_path / "b", tmp_path / "c"])
+    # The command line trains on both folders at once.
+    proc = subprocess.run([sys.executable, "-m", "scan2cad", "train", "--data", str(root / "samples"), str(tmp_path / "b"),
+                           "--out", str(tmp_path / "run"), "--steps", "2", "--batch", "4", "--pretrain-steps", "2"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    _, info = weights_io.load_weights(tmp_path / "run" / "weights.pt")
+    assert info["samples"] == [str(root / "samples"), str(tmp_path / "b")] and info["steps"] == 2
 
 
 def test_weights_load_without_pickle_and_are_checked(tmp_path):
