@@ -17,8 +17,8 @@ negatives are 1 : 2.
 Storage: one compressed shard per scan (``<id_scan>.npz``: crops quantised to int8 in
 units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the distance
 fields of every model the shards refer to, so a DF is stored once, not per sample.
-:class:`SampleStore` holds them in memory (compressed) for training, from one folder or several, :func:`iterate_samples` streams them
-back for evaluation.
+:class:`SampleStore` holds them in memory (compressed) for training, from one folder or
+several; :func:`iterate_samples` streams them back for evaluation.
 """
 from __future__ import annotations
 
