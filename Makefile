@@ -38,15 +38,16 @@ PLATFORMS ?= linux-x64
 extension: $(STAMP)
 	$(BIN)/scan2cad extension --out dist $(foreach p,$(PLATFORMS),--platform $(p))
 
-# The shipped network weights (model/weights/), from nothing, in about 1.75 to 2.5 hours on 2
+# The shipped network weights (model/weights/), from nothing, in about 2 to 2.5 hours on 2
 # cores: a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
 # and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), a
 # training run of 7000 steps with stretched CAD copies (0.60 s a step alone on the 2026-12-17
-# host, about 70 minutes; the 2-core host's speed varies between days), then a second 60-scene
-# dataset from another CAD library (seed 11: 147 more training models) and its training
-# samples (about 10 minutes) and a second stage of 1000 steps on them from the first stage's
-# weights at half the learning rate (10.4 minutes). See model/README.md for the figures of the
-# shipped run.
+# host, about 70 minutes; the 2-core host's speed varies between days), then two more 60-scene
+# datasets from other CAD libraries (seeds 11 and 13: 286 more training models) and their
+# training samples (10 to 15 minutes each), and a second stage of 1000 steps on the training
+# samples of all three libraries at once, from the first stage's weights at half the learning
+# rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples). See
+# model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
@@ -56,7 +57,10 @@ weights: $(STAMP)
 		--out $(WEIGHTS_WORK)/run --config small --steps 7000 --positives 10 --stretch 0.25 --validate-every 1000
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data2 --scenes 60 --seed 11 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data2 --out $(WEIGHTS_WORK)/train_samples2 --split train
-	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples2 --val $(WEIGHTS_WORK)/val_samples \
+	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data3 --scenes 60 --seed 13 --models-per-family 48 --no-vox
+	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data3 --out $(WEIGHTS_WORK)/train_samples3 --split train
+	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
+		--val $(WEIGHTS_WORK)/val_samples \
 		--out $(WEIGHTS_WORK)/run2 --config small --steps 1000 --lr 5e-4 --seed 1 --positives 10 --stretch 0.25 \
 		--validate-every 1000 --init $(WEIGHTS_WORK)/run/weights.pt
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run2/weights.pt model/weights/scan2cad_small.pt
