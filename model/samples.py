@@ -308,7 +308,7 @@ class SampleStore:
     Each distinct crop is kept once, zlib-compressed (level 1): about 50 KiB where the raw int8
     crop takes 256 KiB, and a keypoint's crop is shared by its positive and negative pairs. So
     a 60-scene dataset's 41,421 training samples take 1.35 GiB instead of 10.1 (loaded in 77 s
-    on 2 cores), and a crop decompresses in under a millisecond, in the prefetch thread."""
+    to 100 s on 2 cores), and a crop decompresses in under a millisecond, in the prefetch thread."""
 
     def __init__(self, folders: str | Path | Sequence[str | Path], max_gib: float = 16.0, progress: bool = False):
         folders = [Path(folders)] if isinstance(folders, (str, Path)) else [Path(f) for f in folders]
