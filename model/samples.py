@@ -348,11 +348,11 @@ class SampleStore:
             for path in shards:
                 with np.load(path) as z:
                     crops = z["crops"]
-                    first: dict[bytes, int] = {}
-                    crop_of = np.array([first.setdefault(c.tobytes(), len(first)) for c in crops], dtype=np.int32)
-                    unique = [crops[i] for i in np.unique(crop_of, return_index=True)[1]]
+                    # Distinct crops in first-seen order: the dict's keys, numbered by its values.
+                    distinct: dict[bytes, int] = {}
+                    crop_of = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in crops], dtype=np.int32)
                     parts["crop_index"].append(crop_of + len(self._crops))
-                    for packed in pool.map(lambda c: zlib.compress(c.tobytes(), 1), unique):
+                    for packed in pool.map(lambda raw: zlib.compress(raw, 1), distinct):
                         self._crops.append(packed)
                         held += len(packed)
                     if held / 2 ** 30 > max_gib:
