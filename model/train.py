@@ -216,12 +216,14 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     store = SampleStore(folders, progress=progress)
     if len(store) < settings.batch:
         raise ValueError(f"{', '.join(map(str, folders))}: {len(store)} samples, fewer than one batch of {settings.batch}")
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
     # Channels-last 3D tensors make the CPU convolutions (oneDNN) about a quarter faster.
     net = CorrespondenceNet(CONFIGS[settings.config]).to(memory_format=torch.channels_last_3d)
     checkpoint = out / "checkpoint.pt"
+    # Read before the run folder is made, so that a wrong --init leaves no half-made run behind.
+    start_from = _weights_to_start_from(net, settings) if settings.init and not checkpoint.is_file() else None
+    out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.csv"
     step = 0
     elapsed_before = 0.0
@@ -241,8 +243,10 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         log(f"resumed at step {step}")
     else:
         (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
-        if settings.init:
-            _start_from(net, settings, log)
+        if start_from is not None:
+            trained, steps = start_from
+            net.load_state_dict(trained)
+            log(f"started from {settings.init} ({steps} steps)")
         elif settings.pretrain_steps:
             pretrain_cad_encoder(net, store.dfs, settings.pretrain_steps, settings.seed, log)
     if settings.freeze_pretrained:
@@ -300,15 +304,15 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     return info
 
 
-def _start_from(net: CorrespondenceNet, settings: TrainSettings, log) -> None:
+def _weights_to_start_from(net: CorrespondenceNet, settings: TrainSettings) -> tuple[dict, object]:
+    """The --init weights' tensors and step count, checked against this run's network."""
     trained, info = load_weights(settings.init)
     # The whole configuration, not its name: a changed 'small' would otherwise fail in
     # load_state_dict with a list of tensor shapes.
     if trained.config != net.config:
         raise ValueError(f"{settings.init}: weights of the '{trained.config.name}' network as it was saved, "
                          f"not this run's '{settings.config}'")
-    net.load_state_dict(trained.state_dict())
-    log(f"started from {settings.init} ({info.get('steps', '?')} steps)")
+    return trained.state_dict(), info.get("steps", "?")
 
 
 def _append_val(path: Path, step: int, figures: dict) -> None:

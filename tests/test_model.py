@@ -170,6 +170,7 @@ def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_sam
     with pytest.raises(ValueError, match="'small' network as it was saved, not this run's 'paper'"):
         train(tiny_samples / "samples", tiny_samples / "stage2_paper",
               TrainSettings(config="paper", steps=0, batch=4, init=str(first / "weights.pt")), progress=False)
+    assert not (tiny_samples / "stage2_paper").exists()  # a wrong --init leaves no half-made run folder
 
 
 def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
