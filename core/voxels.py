@@ -40,9 +40,6 @@ class VoxelGrid:
     def dims(self) -> tuple[int, int, int]:
         return tuple(int(d) for d in self.data.shape)
 
-    def world_to_grid(self) -> np.ndarray:
-        return np.linalg.inv(self.grid2world)
-
 
 def _row_major_for(path: Path, row_major: bool | None) -> bool:
     if row_major is not None:
