@@ -213,6 +213,10 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     out = Path(out)
     if settings.config not in CONFIGS:
         raise ValueError(f"unknown network configuration {settings.config!r}; choose from {', '.join(CONFIGS)}")
+    checkpoint = out / "checkpoint.pt"
+    # Checked before the samples load (minutes for several folders) and before the run folder
+    # is made, so that a wrong --init fails at once and leaves no half-made run behind.
+    start_from = _weights_to_start_from(settings) if settings.init and not checkpoint.is_file() else None
     store = SampleStore(folders, progress=progress)
     if len(store) < settings.batch:
         raise ValueError(f"{', '.join(map(str, folders))}: {len(store)} samples, fewer than one batch of {settings.batch}")
@@ -220,9 +224,6 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     np.random.seed(settings.seed)
     # Channels-last 3D tensors make the CPU convolutions (oneDNN) about a quarter faster.
     net = CorrespondenceNet(CONFIGS[settings.config]).to(memory_format=torch.channels_last_3d)
-    checkpoint = out / "checkpoint.pt"
-    # Read before the run folder is made, so that a wrong --init leaves no half-made run behind.
-    start_from = _weights_to_start_from(net, settings) if settings.init and not checkpoint.is_file() else None
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.csv"
     step = 0
@@ -304,12 +305,12 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     return info
 
 
-def _weights_to_start_from(net: CorrespondenceNet, settings: TrainSettings) -> tuple[dict, object]:
-    """The --init weights' tensors and step count, checked against this run's network."""
+def _weights_to_start_from(settings: TrainSettings) -> tuple[dict, object]:
+    """The --init weights' tensors and step count, checked against this run's configuration."""
     trained, info = load_weights(settings.init)
     # The whole configuration, not its name: a changed 'small' would otherwise fail in
     # load_state_dict with a list of tensor shapes.
-    if trained.config != net.config:
+    if trained.config != CONFIGS[settings.config]:
         raise ValueError(f"{settings.init}: weights of the '{trained.config.name}' network as it was saved, "
                          f"not this run's '{settings.config}'")
     return trained.state_dict(), info.get("steps", "?")
