@@ -38,7 +38,11 @@ UPRIGHT = Z_UP_TO_Y_UP[:3, :3].T.copy()
 class AlignSettings:
     levels: int = 3                      # heatmap pyramid: 32^3, 16^3, 8^3
     iterations: int = 12                 # LM steps per pyramid level
-    headings: int = 4                    # initial headings per restart (turns about the vertical)
+    # Initial headings per restart (turns about the vertical). 8 and the 48 two-point starts
+    # below placed 92 of the 172 objects of the 24 seed-7 tuning rooms against 87 with 4 and
+    # 24, and 82 of 156 on the benchmark rooms against 80, at 4 to 6 s more a room (twice
+    # the alignment time; with a pool of 100 models about 13 s more; docs/BENCHMARKS.md).
+    headings: int = 8
     max_restarts: int = 24               # scan points used as restarts per model (best compatibility first)
     # Starts per scan point: its heatmap's highest local maxima. 3 gave 2 more right of 90 on
     # the tuning rooms but 5 fewer of 156 on the 20 benchmark rooms, at 2 to 3 times the
@@ -50,11 +54,10 @@ class AlignSettings:
     # were over 50 % off in some axis (docs/BENCHMARKS.md).
     scale_prior: float = 30.0
     # Starts from two correspondences that agree on a pose (see two_point_starts): at most this
-    # many a model, beside the single-point starts. With true correspondences 24 placed 159 of
-    # the 187 benchmark objects against 151 without; with the network the same 51 of 156, at
-    # 1.1 s more a scene (docs/BENCHMARKS.md). 0: none.
-    two_point_starts: int = 24
-    two_point_pairs: int = 48            # best pairs (by compatibility) those hypotheses are built from
+    # many a model, beside the single-point starts. With true correspondences 24 of them placed
+    # 159 of the 187 benchmark objects against 151 without (docs/BENCHMARKS.md). 0: none.
+    two_point_starts: int = 48
+    two_point_pairs: int = 96            # best pairs (by compatibility) those hypotheses are built from
     two_point_peaks: int = 3             # highest local maxima of each heatmap they may use
     two_point_tolerance: float = 0.08    # metres two correspondences may disagree by
     upright: bool = True                 # rotate about the scan's vertical only (gravity-aligned scans)

@@ -1,6 +1,7 @@
 """Alignment (LM on heatmaps), pruning, CAD sets and the end-to-end pipeline."""
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -49,13 +50,15 @@ def test_lm_recovers_a_9dof_pose_from_heatmaps():
     # weak prior they win.
     predicted = np.array([0.88, 1.21, 0.99])
     m = ModelCorrespondences(scan, heat, np.tile(predicted, (12, 1)), rng.uniform(0.5, 1, 12))
-    candidates = align_models([m], AlignSettings(two_point_starts=0))
-    assert len(candidates) == 12 * AlignSettings().headings
+    # The four fixed headings and no two-point starts: the LM and the prior on their own.
+    settings = AlignSettings(headings=4, two_point_starts=0)
+    candidates = align_models([m], settings)
+    assert len(candidates) == 12 * 4
     best = min(candidates, key=lambda c: c.energy)
     assert np.linalg.norm(best.pose.t - truth.t) < 0.02
     assert quat_angle_deg(best.pose.q, truth.q) < 2.0
     assert np.all(np.abs(best.pose.s - truth.s) < np.abs(predicted - truth.s))
-    weak = min(align_models([m], AlignSettings(scale_prior=1.0)), key=lambda c: c.energy)
+    weak = min(align_models([m], replace(settings, scale_prior=1.0)), key=lambda c: c.energy)
     assert np.all(np.abs(weak.pose.s / truth.s - 1) < 0.05)
     assert best.support == 12 and best.compatibility == pytest.approx(m.compatibility.mean(), rel=1e-5)
     # Upright: every candidate keeps the CAD's +Y on the scan's +Z.
@@ -82,9 +85,10 @@ def test_starts_from_every_high_peak_of_multimodal_heatmaps():
         candidates = align_models([m], settings)
         return len(candidates), min(np.linalg.norm(c.pose.t - truth.t) for c in candidates)
 
-    count, error = best_error(AlignSettings(peaks=2, two_point_starts=0))
-    assert count == 12 * 2 * AlignSettings().headings and error < 0.02
-    _, argmax_only = best_error(AlignSettings(peaks=1, two_point_starts=0))  # every start on the decoys' pose
+    # Four headings: none of them starts near the truth's -20 degrees from the decoys' point.
+    count, error = best_error(AlignSettings(peaks=2, two_point_starts=0, headings=4))
+    assert count == 12 * 2 * 4 and error < 0.02
+    _, argmax_only = best_error(AlignSettings(peaks=1, two_point_starts=0, headings=4))  # every start on the decoys' pose
     assert argmax_only > 0.04
 
 
@@ -104,10 +108,10 @@ def test_pairs_of_correspondences_start_where_no_single_point_start_reaches():
         c = min(candidates, key=lambda c: np.linalg.norm(c.pose.t - truth.t))
         return len(candidates), np.linalg.norm(c.pose.t - truth.t), quat_angle_deg(c.pose.q, truth.q)
 
-    _, single, _ = best(AlignSettings(two_point_starts=0))
+    _, single, _ = best(AlignSettings(two_point_starts=0, headings=4))
     assert single > 0.04
-    count, error, angle = best(AlignSettings(two_point_starts=4))
-    assert 12 * AlignSettings().headings < count <= 12 * AlignSettings().headings + 4
+    count, error, angle = best(AlignSettings(two_point_starts=4, headings=4))
+    assert 12 * 4 < count <= 12 * 4 + 4
     assert error < 0.02 and angle < 2.0
     # The hypotheses themselves: upright, one of them near the truth before any LM step.
     starts = two_point_starts(m, truth.s, AlignSettings(two_point_starts=4))
