@@ -40,8 +40,8 @@ class AlignSettings:
     iterations: int = 12                 # LM steps per pyramid level
     # Initial headings per restart (turns about the vertical). 8 and the 48 two-point starts
     # below placed 92 of the 172 objects of the 24 seed-7 tuning rooms against 87 with 4 and
-    # 24, and 82 of 156 on the benchmark rooms against 80, at 4 to 6 s more a room (twice
-    # the alignment time; with a pool of 100 models about 13 s more; docs/BENCHMARKS.md).
+    # 24, and 82 of 156 on the benchmark rooms against 80, at 4 to 6 s more a room (about
+    # twice the alignment time, with a pool of 100 models too; docs/BENCHMARKS.md).
     headings: int = 8
     max_restarts: int = 24               # scan points used as restarts per model (best compatibility first)
     # Starts per scan point: its heatmap's highest local maxima. 3 gave 2 more right of 90 on
