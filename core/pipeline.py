@@ -169,7 +169,8 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
         c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]
         scores = {"confidence": fit.confidence, "observed_share": fit.observed_share, "misfit": fit.misfit,
                   "surface_fit": fit.surface_fit, "inlier_share": fit.inlier_share,
-                  "explained_share": fit.explained_share, "compatibility": c.compatibility, "energy": c.energy,
+                  "explained_share": fit.explained_share, "front_openness": fit.front_openness,
+                  "compatibility": c.compatibility, "energy": c.energy,
                   "support": float(c.support)}
         alignments.append(Alignment(cad.catid, cad.id_cad, poses[i], cad.center, cad.bbox, cad.sym, scores, cad.path))
     done("pruning")

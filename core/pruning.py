@@ -24,6 +24,15 @@ true correspondences are decisive, the network's weak on new models. On the tuni
 confidence times support placed 24 (67 and 70 with true correspondences). Candidates
 whose surface fit is below ``min_surface_fit`` (0.1) are not placed, against the clutter
 of an unconstrained CAD set.
+
+The rank is also weighed, lightly, by how open the space in front of the posed model is
+(:func:`front_openness`): ShapeNet models face -Z, and furniture faces into the room, where
+the scanner went, so the slab in front of a cabinet, shelf, sofa or monitor is mostly
+observed free space and the slab behind it mostly wall or unknown. On the benchmark rooms
+the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs (chairs
+pushed in at a desk face it). The weight is small (``front_weight``, 5 % at most) because
+it is a tie-break: a thin monitor or shelf fits the scan about as well turned 180 degrees
+about the vertical, and its heatmaps do not tell the two apart either (docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -47,6 +56,7 @@ class PruneSettings:
     min_support: int = 0               # candidates explaining fewer correspondences are dropped
     min_surface_fit: float = 0.1       # candidates whose surface fit is below it are dropped
     max_objects: int | None = None     # keep at most this many (best first)
+    front_weight: float = 0.05         # rank factor exp(front_weight * open share in front); 0: off
 
 
 @dataclass
@@ -56,6 +66,7 @@ class Fit:
     confidence: float        # 1 - sqrt(misfit) / truncation
     inlier_share: float = 0.0      # of the CAD surface, on the observed scan surface
     explained_share: float = 0.0   # of the observed scan surface in the box, on the CAD surface
+    front_openness: float = 0.0    # of the slab in front of the box (CAD -Z), observed free space
 
     @property
     def surface_fit(self) -> float:
@@ -130,6 +141,25 @@ def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, ha
     return float(np.mean(metres < fit_distance * surface.voxel))
 
 
+# The slab in front of a box, in box units across its front face (x, y) and metres out from it.
+_FRONT_ACROSS = np.linspace(-0.8, 0.8, 7)
+_FRONT_DEPTHS = np.linspace(0.05, 0.3, 5)
+_FRONT_GRID = np.array([[x, y, d] for x in _FRONT_ACROSS for y in _FRONT_ACROSS for d in _FRONT_DEPTHS])
+
+
+def front_openness(scan: ScanSDF, center: np.ndarray, half_extents: np.ndarray, pose_matrix: np.ndarray) -> float:
+    """Share of a slab 5 to 30 cm in front of the posed CAD box (its raw frame's -Z face, the
+    ShapeNet front) that the scan observed as free space (more than a voxel from any surface)."""
+    center = np.asarray(center, dtype=np.float64)
+    half = np.asarray(half_extents, dtype=np.float64)
+    depth_scale = float(np.linalg.norm(pose_matrix[:3, 2]))   # CAD units -> metres along Z
+    local = np.empty_like(_FRONT_GRID)
+    local[:, :2] = center[:2] + _FRONT_GRID[:, :2] * half[:2]
+    local[:, 2] = center[2] - half[2] - _FRONT_GRID[:, 2] / depth_scale
+    values, known = scan.sample(transform_points(pose_matrix, local))
+    return float(np.mean(known & (values > scan.voxel)))
+
+
 def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list | None = None,
              caps: list[int | None] | None = None) -> list[int]:
     """Indices (in ``order``, best first) kept after dropping those within ``radius`` of a kept
@@ -169,9 +199,12 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
         fits[i].explained_share = explained_share(scan_surface, dfs[models[i]], *boxes[models[i]], poses[i],
                                                   settings.fit_distance)
     ok = [i for i in ok if fits[i].surface_fit >= settings.min_surface_fit]
+    for i in ok:
+        fits[i].front_openness = front_openness(scan, *boxes[models[i]], poses[i])
     # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
-    # models, true correspondences are decisive).
-    rank = np.array([f.surface_fit for f in fits]) * np.sqrt(support)
+    # models, true correspondences are decisive) and, as a tie-break, by the open space in front.
+    rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
+            * np.exp(settings.front_weight * np.array([f.front_openness for f in fits])))
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     centres = np.array([transform_points(M, np.asarray(boxes[m][0], dtype=np.float64)[None])[0]
                         for M, m in zip(poses, models)]).reshape(-1, 3)

@@ -16,7 +16,8 @@ from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
-from scan2cad.core.pruning import PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan, prune
+from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan,
+                                  front_openness, prune)
 from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
@@ -188,6 +189,40 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
     for supports, order in (([1, 9], [1, 0]), ([9, 1], [0, 1])):
         kept, _ = prune(scan, [on_floor, beside], [0, 0], [surface], [box], [df], supports=supports)
         assert kept == order
+
+
+def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first():
+    # A wall at y = 0.5: the room before it seen and free, behind it unseen.
+    voxel, size = 0.03, 80
+    idx = np.indices((size,) * 3).astype(np.float64)
+    g2w = np.eye(4)
+    g2w[:3, :3] *= voxel
+    g2w[:3, 3] = -1.0
+    y = idx[1] * voxel - 1.0
+    known = y < 0.55
+    scan = ScanSDF(np.where(known, np.clip(0.5 - y, -0.15, 0.15), -0.15).astype(np.float32), known, g2w)
+    # A thin upright plate (a screen) at CAD z = 1/30, flat against the wall in both poses:
+    # facing the room (its CAD -Z front towards -y) and turned 180 degrees about the vertical.
+    df = np.broadcast_to(np.abs(np.arange(32) - 16.0)[None, None, :], (32, 32, 32)).astype(np.float32)
+    surface = cad_surface_points(df)
+    box = (np.array([0.0, 0.0, 1 / 30]), np.array([0.5, 0.5, 0.05]))
+    poses = []
+    for yaw in (0.0, 180.0):
+        R = upright_pose(yaw, [0, 0, 0], [1, 1, 1]).R
+        poses.append(upright_pose(yaw, np.array([0.0, 0.5, 0.2]) - R @ box[0], [1, 1, 1]).matrix())
+    facing = [int(P[1, :3] @ np.array([0, 0, -1.0]) < 0) for P in poses]   # front towards -y: the room
+    room, wall = (0, 1) if facing[0] else (1, 0)
+    assert front_openness(scan, *box, poses[room]) > 0.99 and front_openness(scan, *box, poses[wall]) == 0.0
+    fits = [fit_in_scan(scan, surface, P) for P in poses]
+    assert all(f.inlier_share > 0.99 for f in fits)
+    ordered = [poses[wall], poses[room]]   # the wall-facing one first: only the tie-break moves it
+    kept, fits = prune(scan, ordered, [0, 0], [surface], [box], [df])
+    assert kept == [1] and fits[1].front_openness > 0.99
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], PruneSettings(front_weight=0.0))
+    assert kept == [0]
+    # It stays a tie-break: more heatmap support outweighs it.
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], supports=[4, 3])
+    assert kept == [0]
 
 
 @pytest.fixture(scope="module")
