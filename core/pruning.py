@@ -30,7 +30,7 @@ The rank is also weighed, lightly, by how open the space in front of the posed m
 the scanner went, so the slab in front of a cabinet, shelf, sofa or monitor is mostly
 observed free space and the slab behind it mostly wall or unknown. On the benchmark rooms
 the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs (chairs
-pushed in at a desk face it). The weight is small (``front_weight``, 5 % at most) because
+pushed in at a desk face the desk). The weight is small (``front_weight``, 5 % at most) because
 it is a tie-break: a thin monitor or shelf fits the scan about as well turned 180 degrees
 about the vertical, and its heatmaps do not tell the two apart either (docs/BENCHMARKS.md).
 """
