@@ -220,7 +220,8 @@ def _fpfh_settings(args):
 
 
 def _with_options(settings, options: list[str] | None, flag: str):
-    """``FLAG NAME=VALUE`` overrides of a settings object's numbers (``--fpfh``, ``--align``, ``--refine``), for tuning."""
+    """``FLAG NAME=VALUE`` overrides of a settings object's numbers (``--fpfh``, ``--align``, ``--refine``,
+    ``--prune``), for tuning."""
     from dataclasses import fields
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
@@ -318,15 +319,19 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action="append", metavar="NAME=VALUE",
                    help="override one of the refinement's settings on the scan, e.g. iterations=0 to leave "
                         "the heatmap poses as they are (repeatable)")
+    p.add_argument("--prune", action="append", metavar="NAME=VALUE",
+                   help="override one of pruning's settings, e.g. front_weight=0 to rank without the open "
+                        "space in front of each model, or suppression_radius=0.2 (repeatable)")
 
 
 def _with_acceptance(settings, args):
-    """The acceptance options and ``--align NAME=VALUE`` applied to pipeline settings."""
+    """The acceptance options and ``--align``, ``--refine`` and ``--prune NAME=VALUE`` applied to pipeline settings."""
     for name in ("min_support", "min_confidence", "min_surface_fit", "max_objects"):
         if getattr(args, name) is not None:
             setattr(settings.prune, name, getattr(args, name))
     _with_options(settings.align, args.align, "--align")
     _with_options(settings.refine, args.refine, "--refine")
+    _with_options(settings.prune, args.prune, "--prune")
     return settings
 
 

@@ -408,10 +408,13 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     from scan2cad.core.pipeline import PipelineSettings
 
     args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
-                                      "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0"])
+                                      "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0",
+                                      "--prune", "front_weight=0", "--prune", "suppression_radius=0.2"])
     settings = _with_acceptance(PipelineSettings(), args)
     assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
     assert settings.refine.iterations == 0
+    assert (settings.prune.front_weight, settings.prune.suppression_radius) == (0.0, 0.2)
+    assert PipelineSettings().prune.front_weight == PruneSettings().front_weight > 0
     assert PipelineSettings().align.scale_prior == AlignSettings().scale_prior  # the defaults stay untouched
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
                            "--align", "prior=5"], capture_output=True, text=True)
