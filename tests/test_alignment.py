@@ -210,7 +210,7 @@ def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first()
     for yaw in (0.0, 180.0):
         R = upright_pose(yaw, [0, 0, 0], [1, 1, 1]).R
         poses.append(upright_pose(yaw, np.array([0.0, 0.5, 0.2]) - R @ box[0], [1, 1, 1]).matrix())
-    facing = [int(P[1, :3] @ np.array([0, 0, -1.0]) < 0) for P in poses]   # front towards -y: the room
+    facing = [P[1, :3] @ np.array([0, 0, -1.0]) < 0 for P in poses]   # front towards -y: the room
     room, wall = (0, 1) if facing[0] else (1, 0)
     assert front_openness(scan, *box, poses[room]) > 0.99 and front_openness(scan, *box, poses[wall]) == 0.0
     fits = [fit_in_scan(scan, surface, P) for P in poses]
