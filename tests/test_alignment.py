@@ -143,15 +143,16 @@ def test_one_model_in_two_places_and_models_solved_together():
         assert max(c.support for c in near) >= (6 if model == 2 else 10)
 
 
-def _box_scan(tmp_lo=-1.0, size=80, voxel=0.03):
-    """A scan SDF of a floor at z = 0, everything above it seen and free, below it unseen."""
+def _box_scan(tmp_lo=-1.0, size=80, voxel=0.03, axis=2, level=0.0, side=1.0):
+    """A scan SDF of one plane, by default a floor at z = 0: the side ``side`` (+1 or -1) of
+    ``axis`` = ``level`` seen and free, the other side unseen."""
     idx = np.indices((size, size, size)).astype(np.float64)
     g2w = np.eye(4)
     g2w[:3, :3] *= voxel
     g2w[:3, 3] = tmp_lo
-    z = idx[2] * voxel + tmp_lo
-    sdf = np.clip(z, -0.15, 0.15).astype(np.float32)
-    known = z > -0.05
+    height = side * (idx[axis] * voxel + tmp_lo - level)
+    sdf = np.clip(height, -0.15, 0.15).astype(np.float32)
+    known = height > -0.05
     return ScanSDF(np.where(known, sdf, -0.15).astype(np.float32), known, g2w)
 
 
@@ -192,15 +193,7 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
 
 
 def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first():
-    # A wall at y = 0.5: the room before it seen and free, behind it unseen.
-    voxel, size = 0.03, 80
-    idx = np.indices((size,) * 3).astype(np.float64)
-    g2w = np.eye(4)
-    g2w[:3, :3] *= voxel
-    g2w[:3, 3] = -1.0
-    y = idx[1] * voxel - 1.0
-    known = y < 0.55
-    scan = ScanSDF(np.where(known, np.clip(0.5 - y, -0.15, 0.15), -0.15).astype(np.float32), known, g2w)
+    scan = _box_scan(axis=1, level=0.5, side=-1.0)   # a wall at y = 0.5: the room (y < 0.5) seen and free
     # A thin upright plate (a screen) at CAD z = 1/30, flat against the wall in both poses:
     # facing the room (its CAD -Z front towards -y) and turned 180 degrees about the vertical.
     df = np.broadcast_to(np.abs(np.arange(32) - 16.0)[None, None, :], (32, 32, 32)).astype(np.float32)
