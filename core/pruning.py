@@ -27,7 +27,8 @@ of an unconstrained CAD set.
 
 The rank is also weighed, lightly, by how open the space in front of the posed model is
 (:func:`front_openness`): ShapeNet models face -Z, and furniture faces into the room, where
-the scanner went, so the slab in front of a cabinet, shelf, sofa or monitor is mostly
+the scanner went (for a scan mesh: the virtual viewpoints that stand in for it,
+:mod:`.scan_sdf`), so the slab in front of a cabinet, shelf, sofa or monitor is mostly
 observed free space and the slab behind it mostly wall or unknown. On the benchmark rooms
 the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs (chairs
 pushed in at a desk face the desk). The weight is small (``front_weight``, 5 % at most) because
