@@ -186,7 +186,8 @@ def _cmd_align(args) -> int:
             from .blender.batch import write_result_scene
         except ImportError:
             raise ValueError("--glb and --png need the bpy module (pip install bpy==5.0.1) or Blender") from None
-        outputs = write_result_scene(result, args.scan, args.glb, args.png, with_scan=args.with_scan)
+        outputs = write_result_scene(result, args.scan, args.glb, args.png, with_scan=args.with_scan,
+                                     scan_units=args.units)
         for path in outputs.values():
             print(f"wrote {path}")
     return 0
@@ -199,7 +200,8 @@ def _cmd_batch(args) -> int:
 
     tasks = list_scans(args.scans)
     cads = _cad_set(args)
-    summary = run_batch(tasks, cads, args.out, weights=args.weights, settings=_with_acceptance(PipelineSettings(), args),
+    settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
+    summary = run_batch(tasks, cads, args.out, weights=args.weights, settings=settings,
                         workers=args.workers, ray_address=args.ray, glb=args.glb, worker_memory_gb=args.worker_memory_gb,
                         retries=args.retries)
     for row in summary["rows"]:
@@ -560,6 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scans", required=True, help="folder of scans (.ply/.obj/.glb/.vox) or a file listing them")
     _cad_set_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--units", default="m", choices=["m", "cm", "mm"],
+                   help="what the scan meshes' numbers are in, for all of them (default m)")
     p.add_argument("--ray", metavar="local|auto|ADDRESS",
                    help="run on Ray: local (a Ray instance on this machine), auto (this machine's cluster), or a "
                         "cluster address (HOST:6379, ray://HOST:10001); default: without Ray, on this machine")

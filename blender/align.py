@@ -23,7 +23,7 @@ from ..core.cad_df import distance_field
 from ..core.cad_sets import cads_from_files, cads_from_library, random_pool
 from ..core.datasets import SHAPENET_MESH
 from ..core.geometry import Z_UP_TO_Y_UP
-from ..core.meshes import CAD_SUFFIXES, MeshData, cad_box
+from ..core.meshes import CAD_SUFFIXES, UNITS, MeshData, cad_box, scan_size_problem
 from ..core.pipeline import Cancelled, CadModel, PipelineSettings, align_scene
 from ..core.results import AlignmentResult
 from ..core.scan_sdf import scan_sdf_from_mesh
@@ -173,8 +173,15 @@ def gather_inputs(context) -> AlignInputs:
         if not props.library_folder:
             raise ValueError("choose the library folder to draw the random pool from")
         cads = random_pool(bpy.path.abspath(props.library_folder), props.pool_size, seed=props.pool_seed)
+    scan = mesh_data_of(scan_obj, world=True)
+    problem = scan_size_problem(scan.vertices)  # a scan in mm would be voxelised at 1000 times its size
+    if problem is not None:
+        message, unit = problem
+        fix = (f": scale it by {UNITS[unit]:g} and apply the scale, or import it again with Import Scan's Units: {unit}"
+               if unit else "")
+        raise ValueError(f"{scan_obj.name}: {message}{fix}")
     device = props.device.lower() if props.device else "cpu"
-    return AlignInputs(scan_obj.name, mesh_data_of(scan_obj, world=True), cads, object_cads,
+    return AlignInputs(scan_obj.name, scan, cads, object_cads,
                        pipeline_settings(props), props.weights_path or None, device)
 
 

@@ -68,10 +68,26 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 MIN_SCAN_EXTENT_M = 0.1
 
 
-def load_scan_mesh(path: str | Path, units: str = "m") -> MeshData:
+def scan_size_problem(vertices: np.ndarray) -> tuple[str, str | None] | None:
+    """What is wrong with the size of a scan in metres, and the unit ("cm" or "mm") that
+    would make it room-sized; None for a plausible room."""
+    extent = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    if extent > MAX_SCAN_EXTENT_M:
+        # The unit that makes it room-sized (a diagonal of a metre or more) is the likely one.
+        unit = "mm" if extent * UNITS["mm"] >= 1.0 else "cm"
+        name = {"mm": "millimetres", "cm": "centimetres"}[unit]
+        return f"the scan spans {extent:.0f} m, too big for a room: it looks like {name}", unit
+    if extent < MIN_SCAN_EXTENT_M:
+        return f"the scan spans only {extent:.3f} m: a degenerate scan, or not in metres", None
+    return None
+
+
+def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units {unit}") -> MeshData:
     """A scan mesh in scan coordinates (metres, +Z up), checked for a plausible unit.
 
-    ``units``: what the file's numbers are in ("m", "cm" or "mm"); they are converted to metres."""
+    ``units``: what the file's numbers are in ("m", "cm" or "mm"); they are converted to metres.
+    ``unit_hint``: how the caller's user gives the unit, named in the error for a scan that
+    looks like centimetres or millimetres."""
     path = Path(path)
     if path.suffix.lower() not in SCAN_SUFFIXES:
         raise FormatError(path, "", f"unsupported scan type {path.suffix!r} (use one of {', '.join(SCAN_SUFFIXES)})")
@@ -79,14 +95,12 @@ def load_scan_mesh(path: str | Path, units: str = "m") -> MeshData:
         raise ValueError(f"unknown unit {units!r}: use one of {', '.join(UNITS)}")
     mesh = load_mesh(path, gltf_to_z_up=True)
     mesh.vertices *= UNITS[units]
-    extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
-    if extent > MAX_SCAN_EXTENT_M:
-        # The unit that makes it room-sized (a diagonal of a metre or more) is the likely one.
-        guess = "millimetres" if extent * UNITS["mm"] >= 1.0 else "centimetres"
-        raise FormatError(path, "vertices", f"the scan spans {extent:.0f} m, too big for a room: it looks like {guess} "
-                                            f"(convert it, or give its unit: --units {guess[0]}m)")
-    if extent < MIN_SCAN_EXTENT_M:
-        raise FormatError(path, "vertices", f"the scan spans only {extent:.3f} m: a degenerate scan, or not in metres")
+    problem = scan_size_problem(mesh.vertices)
+    if problem is not None:
+        message, unit = problem
+        if unit:
+            message += f" (convert it, or give its unit: {unit_hint.format(unit=unit)})"
+        raise FormatError(path, "vertices", message)
     return mesh
 
 

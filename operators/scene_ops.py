@@ -24,10 +24,13 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
     bl_options = {"REGISTER", "UNDO"}
 
     filter_glob: bpy.props.StringProperty(default="*.ply;*.obj;*.glb;*.gltf", options={"HIDDEN"})
+    units: bpy.props.EnumProperty(
+        name="Units", default="m", description="What the file's numbers are in (converted to metres)",
+        items=[("m", "Metres (m)", ""), ("cm", "Centimetres (cm)", ""), ("mm", "Millimetres (mm)", "")])
 
     def execute(self, context):
         try:
-            obj = scene.import_scan(self.filepath)
+            obj = scene.import_scan(self.filepath, units=self.units, unit_hint="Import Scan's Units: {unit}")
         except USER_ERRORS as e:
             return _report_error(self, e)
         self.report({"INFO"}, f"Imported scan {obj.name} ({len(obj.data.vertices)} vertices)")

@@ -104,9 +104,9 @@ def test_a_worker_killed_in_the_middle_of_a_scan_loses_nothing(batch_inputs, tmp
     assert not list((tmp_path / "out").glob(".*tmp*"))  # no temporary file left behind
 
 
-def _batch_cli(root, out, scans, env=None):
+def _batch_cli(root, out, scans, env=None, units="m"):
     return subprocess.run([sys.executable, "-m", "scan2cad", "batch", "--scans", str(scans), "--cad-dir",
-                           str(root / "cads"), "--out", str(out), "--glb", "trimesh"],
+                           str(root / "cads"), "--out", str(out), "--glb", "trimesh", "--units", units],
                           capture_output=True, text=True, env={**os.environ, **(env or {})})
 
 
@@ -130,12 +130,18 @@ def test_a_corrupt_scan_is_reported_and_the_rest_converted(batch_inputs, tmp_pat
     root, _ = batch_inputs
     scans = tmp_path / "scans"
     scans.mkdir()
-    shutil.copy(root / "scans" / "room0.ply", scans / "good.ply")
+    import trimesh
+
+    good = trimesh.load(root / "scans" / "room0.ply", process=False)
+    good.apply_scale(1000.0)  # in millimetres, given as such
+    good.export(scans / "good.ply")
     (scans / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
-    proc = _batch_cli(root, tmp_path / "out", scans)
+    proc = _batch_cli(root, tmp_path / "out", scans, units="mm")
     assert proc.returncode == 1
     rows = _summary(tmp_path / "out")
     assert rows["good"]["status"] == "ok" and rows["broken"]["status"] == "failed"
+    placed = read_result_json(tmp_path / "out" / "good.json").alignments
+    assert placed and all(np.abs(a.pose.t[:2] - (1.0, 0.5)).max() < 1.2 for a in placed)  # on room0's floor, in metres
     assert "broken" in proc.stderr and rows["broken"]["error"]
     assert not (tmp_path / "out" / "broken.json").exists()
 

@@ -11,8 +11,9 @@ from scan2cad.blender import align, scene
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.alignment import UPRIGHT
 from scan2cad.core.geometry import Pose, matrix_to_quat
+from scan2cad.core.meshes import load_scan_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene
-from scan2cad.core.results import Alignment, AlignmentResult
+from scan2cad.core.results import Alignment, AlignmentResult, read_result_json
 from scan2cad.core.scan_sdf import scan_sdf_from_mesh
 from scan2cad.model.inference import Predictor
 
@@ -92,6 +93,12 @@ def test_errors_and_cancel_leave_the_scene_unchanged(demo_scene, tmp_path):
     bpy.context.view_layer.objects.active = None
     with pytest.raises(RuntimeError, match="choose the scan"):
         bpy.ops.scan2cad.align()
+    # A scan object in millimetres is refused before anything is voxelised, with the fix.
+    props.scan_object = demo_scene
+    demo_scene.scale = (1000, 1000, 1000)
+    with pytest.raises(RuntimeError, match=r"looks like millimetres: scale it by 0\.001"):
+        bpy.ops.scan2cad.align()
+    demo_scene.scale = (1, 1, 1)
     assert names() == before
     # A cancelled job stops between stages and never reaches the scene.
     props.scan_object = demo_scene
@@ -138,19 +145,23 @@ def test_collection_objects_as_cad_models(demo_scene):
 
 def test_batch_converts_a_folder_and_reports_a_bad_scan(tmp_path):
     import csv
-    import shutil
     import subprocess
     import sys
+
+    import trimesh
 
     from conftest import REPO
 
     scans = tmp_path / "scans"
     scans.mkdir()
-    shutil.copy(Dataset(DEMO).scan_mesh_path(SCAN_ID), scans / "office.ply")
+    # The demo scan in centimetres: --units cm must reach the alignment and the scene's scan alike.
+    office = trimesh.load(Dataset(DEMO).scan_mesh_path(SCAN_ID), process=False)
+    office.apply_scale(100.0)
+    office.export(scans / "office.ply")
     (scans / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(REPO / "batch.py"), "--scans", str(scans), "--cad-dir",
-                           str(DEMO / "shapenet"), "--out", str(out), "--size", "320x240"],
+                           str(DEMO / "shapenet"), "--out", str(out), "--size", "320x240", "--units", "cm"],
                           capture_output=True, text=True)
     assert proc.returncode == 1, proc.stderr  # one scan failed
     rows = {r["scan"]: r for r in csv.DictReader(open(out / "summary.csv"))}
@@ -158,6 +169,9 @@ def test_batch_converts_a_folder_and_reports_a_bad_scan(tmp_path):
     assert rows["office"]["status"] == "ok" and int(rows["office"]["objects"]) > 0
     assert (out / "office.glb").stat().st_size > 1000 and (out / "office.png").stat().st_size > 1000
     assert "[2/2]" in proc.stdout
+    lo, hi = load_scan_mesh(Dataset(DEMO).scan_mesh_path(SCAN_ID)).bounds
+    for a in read_result_json(out / "office.json").alignments:  # poses in metres, inside the room
+        assert np.all(a.pose.t >= lo - 0.5) and np.all(a.pose.t <= hi + 0.5)
 
 
 def test_align_from_keypoint_pairs_poses_the_active_object(demo_scene):
