@@ -169,9 +169,9 @@ def _cmd_align(args) -> int:
         from .core.fpfh_baseline import align_scene_fpfh
 
         result = align_scene_fpfh(args.scan, cads, _fpfh_settings(args), id_scan=id_scan, units=args.units,
-                                  progress=_stage_printer(id_scan))
+                                  progress=_stage_printer(id_scan), up=args.up)
     else:
-        settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
+        settings = _with_acceptance(PipelineSettings(scan_units=args.units, scan_up=args.up), args)
         predictor = Predictor(weights=args.weights, device=args.device)
         result = align_scene(args.scan, cads, predictor, settings, id_scan=id_scan, progress=_stage_printer(id_scan))
     write_result_json(args.out, result)
@@ -187,7 +187,7 @@ def _cmd_align(args) -> int:
         except ImportError:
             raise ValueError("--glb and --png need the bpy module (pip install bpy==5.0.1) or Blender") from None
         outputs = write_result_scene(result, args.scan, args.glb, args.png, with_scan=args.with_scan,
-                                     scan_units=args.units)
+                                     scan_units=args.units, scan_up=args.up)
         for path in outputs.values():
             print(f"wrote {path}")
     return 0
@@ -200,7 +200,7 @@ def _cmd_batch(args) -> int:
 
     tasks = list_scans(args.scans)
     cads = _cad_set(args)
-    settings = _with_acceptance(PipelineSettings(scan_units=args.units), args)
+    settings = _with_acceptance(PipelineSettings(scan_units=args.units, scan_up=args.up), args)
     summary = run_batch(tasks, cads, args.out, weights=args.weights, settings=settings,
                         workers=args.workers, ray_address=args.ray, glb=args.glb, worker_memory_gb=args.worker_memory_gb,
                         retries=args.retries)
@@ -379,6 +379,10 @@ def _build_platform_extension(args, root: Path, platform: str, requirements: lis
     print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MB, {len(wheels)} wheels)")
 
 
+UP_HELP = ("the axis that points up in the scan mesh's numbers: y for a +Y-up file (OBJ files often are: Blender's "
+           "OBJ writer by default); default: +Y for glTF, +Z for PLY and OBJ (ScanNet's); results are +Z up")
+
+
 def _cad_set_arguments(p: argparse.ArgumentParser) -> None:
     """The CAD set's three sources, as :func:`_cad_set` reads them."""
     p.add_argument("--cad-dir", help="ShapeNet-layout folder (<catid>/<id>/models/model_normalized.obj): all its models")
@@ -514,7 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Voxelise the scan, detect Harris keypoints, predict correspondences with the network, "
                                    "solve 9-DoF poses and prune them against the scan's observed space. The CAD set is a "
                                    "ShapeNet-layout folder, files chosen by hand, or a random pool from a library.")
-    p.add_argument("--scan", required=True, help="scan mesh (.ply/.obj/.glb, metres, +Z up) or release volume (.vox)")
+    p.add_argument("--scan", required=True, help="scan mesh (.ply/.obj/.glb; metres and +Z up unless --units and --up "
+                                                 "say otherwise) or release volume (.vox)")
     _cad_set_arguments(p)
     p.add_argument("--out", required=True, help="result JSON (poses, scores, timings)")
     p.add_argument("--csv", help="also write the alignments as a Scan2CAD benchmark CSV")
@@ -522,6 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--with-scan", action="store_true", help="include the scan mesh in the .glb")
     p.add_argument("--png", help="also render a preview picture (needs the bpy module)")
     p.add_argument("--units", default="m", choices=["m", "cm", "mm"], help="unit of the scan mesh's numbers (default m)")
+    p.add_argument("--up", choices=["z", "y"], help=UP_HELP)
     p.add_argument("--id", help="scan id written in the result (default: from the file name)")
     _acceptance_arguments(p)
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
@@ -564,6 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--units", default="m", choices=["m", "cm", "mm"],
                    help="what the scan meshes' numbers are in, for all of them (default m)")
+    p.add_argument("--up", choices=["z", "y"], help=UP_HELP)
     p.add_argument("--ray", metavar="local|auto|ADDRESS",
                    help="run on Ray: local (a Ray instance on this machine), auto (this machine's cluster), or a "
                         "cluster address (HOST:6379, ray://HOST:10001); default: without Ray, on this machine")

@@ -30,6 +30,8 @@ def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
     p.add_argument("--weights", help="conversion: network weights (default: the shipped ones)")
     p.add_argument("--units", default="m", choices=["m", "cm", "mm"],
                    help="conversion: what the scan meshes' numbers are in (default m)")
+    p.add_argument("--up", choices=["z", "y"], help="conversion: the axis that points up in the scan meshes' numbers "
+                                                   "(default: +Y for glTF, +Z for PLY and OBJ)")
     p.add_argument("--data", help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
     p.add_argument("--scan", help="scan id, e.g. scene0470_00")
     p.add_argument("--result", help="alignment result JSON to place instead of the annotation")
@@ -82,9 +84,10 @@ def run(args) -> dict:
 
 def write_result_scene(result, scan_mesh: str | Path | None, glb: str | Path | None = None,
                        png: str | Path | None = None, with_scan: bool = False, size: tuple[int, int] = (960, 720),
-                       library=None, scan_units: str = "m") -> dict:
+                       library=None, scan_units: str = "m", scan_up: str | None = None) -> dict:
     """A fresh scene of the scan and the result's placed models, written to .glb and/or .png
-    (``scan_units``: what the scan mesh's numbers are in, as the alignment read them)."""
+    (``scan_units`` and ``scan_up``: how the scan mesh's numbers are to be read, as the
+    alignment read them)."""
     import bpy
 
     from . import scene
@@ -92,7 +95,7 @@ def write_result_scene(result, scan_mesh: str | Path | None, glb: str | Path | N
     bpy.ops.wm.read_factory_settings(use_empty=True)
     with scene.scene_transaction():
         if scan_mesh is not None and Path(scan_mesh).suffix.lower() in (".ply", ".obj", ".glb", ".gltf"):
-            scene.import_scan(scan_mesh, result.id_scan or Path(scan_mesh).stem, scan_units)
+            scene.import_scan(scan_mesh, result.id_scan or Path(scan_mesh).stem, scan_units, up=scan_up)
         scene.place_alignments(result.alignments, library)
     outputs = {}
     if glb and result.alignments:
@@ -135,11 +138,11 @@ def convert_folder(args) -> int:
         name = path.stem.replace("_vh_clean_2", "")
         started = time.perf_counter()
         try:
-            job = AlignJob(AlignInputs(name, load_scan_mesh(path, args.units), cads), predictor)
+            job = AlignJob(AlignInputs(name, load_scan_mesh(path, args.units, up=args.up), cads), predictor)
             result = job.run()
             write_result_json(out / f"{name}.json", result)
             write_result_scene(result, path, out / f"{name}.glb", out / f"{name}.png", args.with_scan, (width, height),
-                               scan_units=args.units)
+                               scan_units=args.units, scan_up=args.up)
             warnings = "" if result.alignments else "no model placed"
             rows.append([name, len(result.alignments), f"{time.perf_counter() - started:.1f}", "ok", warnings])
         except Exception as e:  # one bad scan must not stop the others; it is reported and counted

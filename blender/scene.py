@@ -120,11 +120,12 @@ def matrix_world_array(obj) -> np.ndarray:
 
 # --------------------------------------------------------------------------- scans
 def import_scan(path: str | Path, name: str | None = None, units: str = "m",
-                unit_hint: str = "--units {unit}") -> bpy.types.Object:
+                unit_hint: str = "--units {unit}", up: str | None = None) -> bpy.types.Object:
     """Import a scan mesh (.ply/.obj/.glb) into the "Scan" collection, in scan coordinates
-    (metres: ``units`` is what the file's numbers are in; see ``load_scan_mesh``)."""
+    (metres, +Z up: ``units`` and ``up`` say how the file's numbers are to be read; see
+    ``load_scan_mesh``)."""
     path = Path(path)
-    data = load_scan_mesh(path, units, unit_hint)  # reads and checks before the scene is touched
+    data = load_scan_mesh(path, units, unit_hint, up)  # reads and checks before the scene is touched
     with scene_transaction():
         return _add_scan(data, path, name)
 

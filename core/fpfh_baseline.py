@@ -274,7 +274,7 @@ def ransac(scan_kp: np.ndarray, cad_kp: np.ndarray, pairs: np.ndarray, settings:
 # --------------------------------------------------------------------------- the scene
 def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings: FpfhSettings | None = None,
                      id_scan: str = "", units: str = "m", progress: Callable[[str, float], None] | None = None,
-                     cancel: Callable[[], bool] | None = None) -> AlignmentResult:
+                     cancel: Callable[[], bool] | None = None, up: str | None = None) -> AlignmentResult:
     """Posed CAD models for a scan (an SDF, a ``.vox`` or a mesh file), best supported first;
     ``progress`` and ``cancel`` as for :func:`core.pipeline.align_scene`."""
     _require_open3d()
@@ -284,7 +284,7 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
     done = StageClock(STAGES, progress, cancel)
     seconds = done.seconds
 
-    scan, scan_path = prepare_scan(scan, units)
+    scan, scan_path = prepare_scan(scan, units, up)
     done("voxelize")
 
     scan_kp = harris_keypoints(scan, settings.keypoints).positions

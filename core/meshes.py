@@ -2,8 +2,9 @@
 
 Scans (.ply / .obj / .glb / .gltf) are returned in scan coordinates, metres, +Z up:
 PLY and OBJ numbers are taken as they are (ScanNet's ``_vh_clean_2.ply`` is already
-in that frame); glTF files are +Y up by definition, so they are turned back to +Z up
-the way Blender's importer does. CAD models are returned in their raw frame, as stored.
+in that frame) unless the caller says the file is +Y up; glTF files are +Y up by
+definition. A +Y-up scan is turned to +Z up the way Blender's importers turn one. CAD
+models are returned in their raw frame, as stored.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ class MeshData:
         return np.stack([self.vertices.min(0), self.vertices.max(0)])
 
 
-def load_mesh(path: str | Path, gltf_to_z_up: bool = False) -> MeshData:
+def load_mesh(path: str | Path) -> MeshData:
     """Read a triangle mesh; raises FileNotFoundError or FormatError naming the file."""
     import trimesh  # imported here: registering the add-on must not need it
 
@@ -59,12 +60,12 @@ def load_mesh(path: str | Path, gltf_to_z_up: bool = False) -> MeshData:
         vc = np.asarray(loaded.visual.vertex_colors)
         if vc.shape == (len(vertices), 4):
             colors = vc.astype(np.uint8)
-    if gltf_to_z_up and suffix in (".glb", ".gltf"):
-        vertices = vertices @ Z_UP_TO_Y_UP[:3, :3]  # inverse of the +Z-up to +Y-up rotation
     return MeshData(vertices, faces, colors)
 
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UP_AXES = ("z", "y")
+GLTF_SUFFIXES = (".glb", ".gltf")
 MIN_SCAN_EXTENT_M = 0.1
 
 
@@ -82,18 +83,26 @@ def scan_size_problem(vertices: np.ndarray) -> tuple[str, str | None] | None:
     return None
 
 
-def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units {unit}") -> MeshData:
+def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units {unit}",
+                   up: str | None = None) -> MeshData:
     """A scan mesh in scan coordinates (metres, +Z up), checked for a plausible unit.
 
     ``units``: what the file's numbers are in ("m", "cm" or "mm"); they are converted to metres.
     ``unit_hint``: how the caller's user gives the unit, named in the error for a scan that
-    looks like centimetres or millimetres."""
+    looks like centimetres or millimetres. ``up``: the axis that points up in the file's
+    numbers, "z" or "y" (OBJ files often are +Y up: Blender's OBJ writer by default); None:
+    +Y for glTF, as its specification says, +Z for PLY and OBJ."""
     path = Path(path)
-    if path.suffix.lower() not in SCAN_SUFFIXES:
+    suffix = path.suffix.lower()
+    if suffix not in SCAN_SUFFIXES:
         raise FormatError(path, "", f"unsupported scan type {path.suffix!r} (use one of {', '.join(SCAN_SUFFIXES)})")
     if units not in UNITS:
         raise ValueError(f"unknown unit {units!r}: use one of {', '.join(UNITS)}")
-    mesh = load_mesh(path, gltf_to_z_up=True)
+    if up is not None and up not in UP_AXES:
+        raise ValueError(f"unknown up axis {up!r}: use one of {', '.join(UP_AXES)}")
+    mesh = load_mesh(path)
+    if (up or ("y" if suffix in GLTF_SUFFIXES else "z")) == "y":
+        mesh.vertices = mesh.vertices @ Z_UP_TO_Y_UP[:3, :3]  # inverse of the +Z-up to +Y-up rotation
     mesh.vertices *= UNITS[units]
     problem = scan_size_problem(mesh.vertices)
     if problem is not None:
@@ -106,7 +115,7 @@ def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units
 
 def load_cad_mesh(path: str | Path) -> MeshData:
     """A CAD model in its raw frame (ShapeNet convention: +Y up, front -Z)."""
-    return load_mesh(path, gltf_to_z_up=False)
+    return load_mesh(path)
 
 
 def cad_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

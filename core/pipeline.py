@@ -80,6 +80,7 @@ class PipelineSettings:
     min_compatibility: float = 0.5   # pairs below it are never kept, whatever Otsu says
     max_pairs: int | None = 4000     # decoded pairs at most (the best by compatibility)
     scan_units: str = "m"            # unit of a scan mesh's numbers: m, cm or mm
+    scan_up: str | None = None       # axis up in a scan mesh's numbers: z, y, or None (the file type's own)
 
 
 class StageClock:
@@ -102,12 +103,12 @@ class StageClock:
             raise Cancelled(f"cancelled after {stage}")
 
 
-def prepare_scan(scan: ScanSDF | str | Path, units: str = "m") -> tuple[ScanSDF, str]:
+def prepare_scan(scan: ScanSDF | str | Path, units: str = "m", up: str | None = None) -> tuple[ScanSDF, str]:
     """The scan as an SDF (voxelising a mesh, reading a ``.vox``) and its path; an error for a
     scan with no observed surface."""
     scan_path = "" if isinstance(scan, ScanSDF) else str(scan)
     if not isinstance(scan, ScanSDF):
-        scan = load_scan_sdf(scan, units=units)
+        scan = load_scan_sdf(scan, units=units, up=up)
     observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
     if observed == 0:
         raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
@@ -128,7 +129,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     done = StageClock(STAGES, progress, cancel)
     seconds = done.seconds
 
-    scan, scan_path = prepare_scan(scan, settings.scan_units)
+    scan, scan_path = prepare_scan(scan, settings.scan_units, settings.scan_up)
     done("voxelize")
 
     keypoints = harris_keypoints(scan, settings.keypoints).positions

@@ -281,13 +281,13 @@ def load_dataset_scan_sdf(dataset, id_scan: str) -> ScanSDF:
     return scan_sdf_from_grid(read_voxel_grid(vox)) if vox.is_file() else load_scan_sdf(dataset.scan_mesh_path(id_scan))
 
 
-def load_scan_sdf(path: str | Path, voxel: float = VOXEL, units: str = "m") -> ScanSDF:
+def load_scan_sdf(path: str | Path, voxel: float = VOXEL, units: str = "m", up: str | None = None) -> ScanSDF:
     """A scan SDF from a release voxel file (.vox, metres) or from a scan mesh (.ply/.obj/.glb,
-    in ``units``)."""
+    in ``units``, ``up`` as for :func:`load_scan_mesh`)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix in (".vox", ".vox2", ".sdf"):
         return scan_sdf_from_grid(read_voxel_grid(path))
     if suffix in MESH_SUFFIXES:
-        return scan_sdf_from_mesh(load_scan_mesh(path, units), voxel)
+        return scan_sdf_from_mesh(load_scan_mesh(path, units, up=up), voxel)
     raise ValueError(f"{path}: not a scan SDF or mesh (use .vox, .ply, .obj or .glb)")

@@ -27,10 +27,15 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
     units: bpy.props.EnumProperty(
         name="Units", default="m", description="What the file's numbers are in (converted to metres)",
         items=[("m", "Metres (m)", ""), ("cm", "Centimetres (cm)", ""), ("mm", "Millimetres (mm)", "")])
+    up_axis: bpy.props.EnumProperty(
+        name="Up", default="FILE", description="The axis that points up in the file's numbers",
+        items=[("FILE", "File Type's", "+Y for glTF (its specification), +Z for PLY and OBJ (ScanNet's)"),
+               ("Z", "+Z", "Z up, as ScanNet's scans"), ("Y", "+Y", "Y up, as Blender's OBJ exports by default")])
 
     def execute(self, context):
+        up = None if self.up_axis == "FILE" else self.up_axis.lower()
         try:
-            obj = scene.import_scan(self.filepath, units=self.units, unit_hint="Import Scan's Units: {unit}")
+            obj = scene.import_scan(self.filepath, units=self.units, unit_hint="Import Scan's Units: {unit}", up=up)
         except USER_ERRORS as e:
             return _report_error(self, e)
         self.report({"INFO"}, f"Imported scan {obj.name} ({len(obj.data.vertices)} vertices)")

@@ -353,6 +353,34 @@ def test_align_cli_says_what_is_wrong(tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+def test_align_cli_reads_a_y_up_scan_into_the_same_poses(tmp_path):
+    import json
+    import shutil
+
+    import trimesh
+
+    from builders import model_on_floor
+
+    chair = next(e for e in Dataset(DEMO).library().entries() if e.catid == "03001627")
+    shutil.copytree(chair.path.parents[1], tmp_path / "cads" / chair.catid / chair.id_cad)
+    mesh, _ = model_on_floor(chair.path, 30, (0.8, 0.4))
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp_path / "z_up.obj")
+    # The same room written +Y up, as Blender's OBJ writer does by default: (x, y, z) -> (x, z, -y).
+    y_up = mesh.vertices[:, [0, 2, 1]] * [1, 1, -1]
+    trimesh.Trimesh(y_up, mesh.faces, process=False).export(tmp_path / "y_up.obj")
+
+    def poses(scan, *extra):
+        out = tmp_path / f"{scan}.json"
+        proc = subprocess.run([sys.executable, "-m", "scan2cad", "align", "--scan", str(tmp_path / f"{scan}.obj"),
+                               "--cad-dir", str(tmp_path / "cads"), "--out", str(out), *extra],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return [a["pose"] for a in json.loads(out.read_text())["alignments"]]
+
+    z_up = poses("z_up")
+    assert z_up and poses("y_up", "--up", "y") == z_up
+
+
 def test_pose_from_keypoint_pairs_by_cma_es():
     from scan2cad.core.keypoint_alignment import align_from_pairs
 

@@ -205,10 +205,14 @@ def test_operators_run_and_report_errors(tmp_path):
     assert snapshot() == before
     assert bpy.ops.scan2cad.export_scene(filepath=str(tmp_path / "out.glb"), with_scan=True) == {"FINISHED"}
     assert len(read_glb(tmp_path / "out.glb")["nodes"]) == N_MODELS + 1
-    # Given its unit, the same file comes in at its size in metres.
+    # Given its unit, the same file comes in at its size in metres; given its up axis, +Z up.
     assert bpy.ops.scan2cad.import_scan(filepath=str(tmp_path / "mm.ply"), units="mm") == {"FINISHED"}
     obj = bpy.context.scene.objects["mm"]
     assert np.allclose(np.ptp([v.co[:] for v in obj.data.vertices], axis=0), 3.0)
+    trimesh.creation.box(extents=(4, 2.5, 3)).export(tmp_path / "y_up.obj")  # 2.5 m tall along +Y
+    assert bpy.ops.scan2cad.import_scan(filepath=str(tmp_path / "y_up.obj"), up_axis="Y") == {"FINISHED"}
+    obj = bpy.context.scene.objects["y_up"]
+    assert np.allclose(np.ptp([v.co[:] for v in obj.data.vertices], axis=0), (4, 3, 2.5))
 
 
 def test_preview_renders_and_restores_the_scene(tmp_path):

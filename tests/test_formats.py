@@ -208,6 +208,12 @@ def test_meshes_load_with_colours_and_fail_clearly(tmp_path, rng):
     trimesh.Scene(m).export(tmp_path / "room.glb")
     back = load_scan_mesh(tmp_path / "room.glb").vertices
     assert np.allclose(back, np.asarray(m.vertices)[:, [0, 2, 1]] * [1, -1, 1], atol=1e-6)
+    # A PLY or OBJ said to be +Y up is turned the same way; a glTF said to be +Z up is not.
+    trimesh.Trimesh(np.asarray(m.vertices)[:, [0, 2, 1]] * [1, 1, -1], m.faces).export(tmp_path / "y_up.obj")
+    assert np.allclose(load_scan_mesh(tmp_path / "y_up.obj", up="y").vertices, m.vertices, atol=1e-6)
+    assert np.allclose(load_scan_mesh(tmp_path / "room.glb", up="z").vertices, m.vertices, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown up axis 'x'"):
+        load_scan_mesh(tmp_path / "room.ply", up="x")
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")
     with pytest.raises(FormatError, match="bad.ply: cannot read mesh"):
         load_scan_mesh(tmp_path / "bad.ply")
