@@ -12,8 +12,6 @@ for the network (:mod:`.oracle`), which measures alignment and pruning alone.
 """
 from __future__ import annotations
 
-import os
-import platform
 import resource
 import sys
 import time
@@ -40,10 +38,7 @@ from ..core.results import (
     write_result_json,
 )
 from ..core.scan_sdf import scan_vox_path
-
-
-def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
+from .host import machine
 
 
 def _peak_memory_mb() -> float:

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .host import machine
+
 
 def make_big_scan(path: Path, seed: int = 0) -> dict:
     """A simulated scan of a furnished 10 m x 10 m x 3 m office (the benchmark's input)."""
@@ -103,8 +105,7 @@ def run(out: Path, repeats: int = 3, cad_models: int = 100) -> dict:
     cad = _child("cad_df", str(cad_models))
     report = {
         "command": "scan2cad bench-stages --out " + str(out),
-        "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores, "
-                   f"Python {platform.python_version()}",
+        "machine": f"{machine()}, Python {platform.python_version()}",
         "scan": scan,
         "voxelise_seconds_median": float(np.median([r["seconds"] for r in runs])),
         "voxelise_seconds_all": [r["seconds"] for r in runs],

@@ -424,6 +424,16 @@ def test_bench_writes_the_report_contract(tmp_path):
     assert json.loads((tmp_path / "e.json").read_text())["instance_average"] == report["instance_average"]
 
 
+def test_the_report_names_the_processor_exactly(tmp_path):
+    from scan2cad.bench.host import _processor
+
+    # Hosts that all say "AMD EPYC" differ several times in speed; family and model tell them apart.
+    (tmp_path / "cpuinfo").write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\n"
+                                      "model\t\t: 1\nmodel name\t: AMD EPYC\n\nprocessor\t: 1\n")
+    assert _processor(tmp_path / "cpuinfo") == "AMD EPYC (family 23, model 1)"
+    assert _processor(tmp_path / "missing") != ""  # elsewhere: what the platform module says
+
+
 def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     from scan2cad.cli import _with_acceptance, build_parser
     from scan2cad.core.pipeline import PipelineSettings
