@@ -127,11 +127,11 @@ def test_a_rerun_after_an_interruption_resumes(batch_inputs, tmp_path):
 
 
 def test_a_corrupt_scan_is_reported_and_the_rest_converted(batch_inputs, tmp_path):
+    import trimesh
+
     root, _ = batch_inputs
     scans = tmp_path / "scans"
     scans.mkdir()
-    import trimesh
-
     good = trimesh.load(root / "scans" / "room0.ply", process=False)
     good.apply_scale(1000.0)  # in millimetres, given as such
     good.export(scans / "good.ply")
