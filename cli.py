@@ -379,8 +379,14 @@ def _build_platform_extension(args, root: Path, platform: str, requirements: lis
     print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MB, {len(wheels)} wheels)")
 
 
-UP_HELP = ("the axis that points up in the scan mesh's numbers: y for a +Y-up file (OBJ files often are: Blender's "
-           "OBJ writer by default); default: +Y for glTF, +Z for PLY and OBJ (ScanNet's); results are +Z up")
+def _scan_reading_arguments(p: argparse.ArgumentParser, whose: str) -> None:
+    """How scan meshes' numbers are read (``--units``, ``--up``), as ``core.meshes.load_scan_mesh`` takes them
+    (its UNITS and UP_AXES, spelled out: parsing the command line must not wait for numpy)."""
+    p.add_argument("--units", default="m", choices=["m", "cm", "mm"], help=f"unit of {whose} numbers (default m)")
+    p.add_argument("--up", choices=["z", "y"],
+                   help=f"the axis that points up in {whose} numbers: y for a +Y-up file (OBJ files often are: "
+                        "Blender's OBJ writer by default); default: +Y for glTF, +Z for PLY and OBJ (ScanNet's); "
+                        "results are +Z up")
 
 
 def _cad_set_arguments(p: argparse.ArgumentParser) -> None:
@@ -526,8 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the clean scene as .glb (needs the bpy module)")
     p.add_argument("--with-scan", action="store_true", help="include the scan mesh in the .glb")
     p.add_argument("--png", help="also render a preview picture (needs the bpy module)")
-    p.add_argument("--units", default="m", choices=["m", "cm", "mm"], help="unit of the scan mesh's numbers (default m)")
-    p.add_argument("--up", choices=["z", "y"], help=UP_HELP)
+    _scan_reading_arguments(p, "the scan mesh's")
     p.add_argument("--id", help="scan id written in the result (default: from the file name)")
     _acceptance_arguments(p)
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
@@ -568,9 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scans", required=True, help="folder of scans (.ply/.obj/.glb/.vox) or a file listing them")
     _cad_set_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--units", default="m", choices=["m", "cm", "mm"],
-                   help="what the scan meshes' numbers are in, for all of them (default m)")
-    p.add_argument("--up", choices=["z", "y"], help=UP_HELP)
+    _scan_reading_arguments(p, "all the scan meshes'")
     p.add_argument("--ray", metavar="local|auto|ADDRESS",
                    help="run on Ray: local (a Ray instance on this machine), auto (this machine's cluster), or a "
                         "cluster address (HOST:6379, ray://HOST:10001); default: without Ray, on this machine")

@@ -18,6 +18,8 @@ from pathlib import Path
 
 
 def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
+    from ..core.meshes import UNITS, UP_AXES
+
     p = argparse.ArgumentParser(
         prog=prog,
         description="Align the CAD models of --cad-dir to every scan of --scans and write each as .glb, .png and "
@@ -28,10 +30,10 @@ def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
     p.add_argument("--cad-dir", help="conversion: the CAD models (ShapeNet layout, or files grouped by subfolder)")
     p.add_argument("--out", help="conversion: output folder")
     p.add_argument("--weights", help="conversion: network weights (default: the shipped ones)")
-    p.add_argument("--units", default="m", choices=["m", "cm", "mm"],
+    p.add_argument("--units", default="m", choices=list(UNITS),
                    help="conversion: what the scan meshes' numbers are in (default m)")
-    p.add_argument("--up", choices=["z", "y"], help="conversion: the axis that points up in the scan meshes' numbers "
-                                                   "(default: +Y for glTF, +Z for PLY and OBJ)")
+    p.add_argument("--up", choices=UP_AXES, help="conversion: the axis that points up in the scan meshes' numbers "
+                                                 "(default: +Y for glTF, +Z for PLY and OBJ)")
     p.add_argument("--data", help="Scan2CAD dataset folder (full_annotations.json, scans/, shapenet/)")
     p.add_argument("--scan", help="scan id, e.g. scene0470_00")
     p.add_argument("--result", help="alignment result JSON to place instead of the annotation")
