@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .scan_sdf import ScanSDF
+from .threads import map_in_threads
 
 
 @dataclass(frozen=True)
@@ -47,9 +48,9 @@ def harris_response(scan: ScanSDF, settings: HarrisSettings = HarrisSettings()) 
     reliable = binary_erosion(scan.known, iterations=2)
     for g in (gx, gy, gz):
         g[~reliable] = 0.0
-    s = settings.sigma
-    xx, yy, zz = gaussian_filter(gx * gx, s), gaussian_filter(gy * gy, s), gaussian_filter(gz * gz, s)
-    xy, xz, yz = gaussian_filter(gx * gy, s), gaussian_filter(gx * gz, s), gaussian_filter(gy * gz, s)
+    # The six filters in threads: scipy's filters run outside the GIL.
+    xx, yy, zz, xy, xz, yz = map_in_threads(lambda ab: gaussian_filter(ab[0] * ab[1], settings.sigma),
+                                            [(gx, gx), (gy, gy), (gz, gz), (gx, gy), (gx, gz), (gy, gz)])
     det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
     trace = xx + yy + zz
     return det - settings.k * trace ** 3

@@ -27,7 +27,6 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .alignment import CENTRAL_DIFFERENCES
 from .geometry import Pose, affine_inverse, matrix_to_quat
 from .scan_sdf import ScanSDF
 
@@ -47,13 +46,20 @@ class RefineSettings:
 
 
 class _ScanVolume:
-    """The scan SDF and its observed mask as (1, 1, D, H, W) tensors for trilinear look-ups."""
+    """The scan SDF, its observed mask and its differences between neighbouring voxels as
+    (1, C, D, H, W) tensors for trilinear look-ups."""
 
     def __init__(self, scan: ScanSDF):
         observed = scan.known & (scan.sdf > -scan.truncation + 1e-4)
         sdf = np.where(scan.known, scan.sdf, -scan.truncation).astype(np.float32)
-        self.sdf = torch.from_numpy(sdf)[None, None]
-        self.observed = torch.from_numpy(observed.astype(np.float32))[None, None]
+        self.sdf_observed = torch.from_numpy(np.stack([sdf, observed.astype(np.float32)]))[None]
+        # The difference of two trilinear look-ups half a voxel either side of a point along an
+        # axis is the trilinear look-up, at the point, of the differences between neighbouring
+        # voxels, which lie half a voxel off the grid along that axis. So one look-up per axis
+        # replaces two, the same value to rounding. Zeros padded on both sides keep the
+        # look-ups' zero padding at the border.
+        self.steps = [torch.from_numpy(np.diff(np.pad(sdf, [(1, 1) if a == axis else (0, 0) for a in range(3)]),
+                                               axis=axis))[None, None] for axis in range(3)]
         inv = affine_inverse(scan.grid2world)
         self.world_to_grid = torch.from_numpy(inv[:3, :3].T.copy()).float(), torch.from_numpy(inv[:3, 3]).float()
         self.shape = torch.tensor(scan.shape, dtype=torch.float32)
@@ -61,20 +67,24 @@ class _ScanVolume:
 
     def residuals(self, y: torch.Tensor):
         """At scan points y (N, K, 3): residuals d / truncation (0 where unobserved), their
-        gradient in y (N, K, 3) and the observed mask (N, K)."""
+        gradient in y (N, K, 3) (central differences over one voxel) and the observed mask (N, K)."""
         A, b = self.world_to_grid
-        v = (y @ A + b)[:, :, None] + CENTRAL_DIFFERENCES                        # (N, K, 7, 3)
-        grid = (2 * v / (self.shape - 1) - 1).flip(-1)                          # (x, y, z) = (k, j, i)
-        # The mask is needed at the points only, the distance at the points and their six
-        # neighbours: two look-ups instead of both channels at all seven (a third less time).
-        sdf = F.grid_sample(self.sdf, grid.reshape(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
-                            align_corners=True).reshape(v.shape[:3])
-        mask = F.grid_sample(self.observed, grid[:, :, :1].reshape(1, -1, 1, 1, 3), mode="bilinear",
-                             padding_mode="zeros", align_corners=True).reshape(v.shape[:2])
+        v = y @ A + b                                                             # (N, K, 3) voxel coordinates
+
+        def look_up(volume, v, size):
+            """(C, N, K) values at v. The volume is one, seen as a batch of N (no copy):
+            grid_sample spreads a batch over the threads, and a batch of one would use one."""
+            grid = (2 * v / (size - 1) - 1).flip(-1)[:, :, None, None]           # (x, y, z) = (k, j, i)
+            return F.grid_sample(volume.expand(len(v), -1, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                                 align_corners=True)[:, :, :, 0, 0].transpose(0, 1)
+
+        sdf, mask = look_up(self.sdf_observed, v, self.shape)
+        half = torch.eye(3) * 0.5
+        grad = torch.stack([look_up(self.steps[a], v + half[a], self.shape + 2 * half[a])[0] for a in range(3)], -1)
         # Fully inside observed space only: a look-up that mixes in unknown voxels is unreliable.
         seen = (mask > 0.99).float()
-        r = seen * sdf[..., 0] / self.truncation
-        grad = seen[..., None] * (sdf[..., 2::2] - sdf[..., 1::2]) / (self.voxel * self.truncation)
+        r = seen * sdf / self.truncation
+        grad = seen[..., None] * grad / (self.voxel * self.truncation)
         return r, grad, seen
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from .fusion import TRUNCATION, VOXEL, Camera, DepthRenderer
 from .geometry import affine_inverse
 from .meshes import MeshData, load_scan_mesh
+from .threads import map_in_threads, thread_count
 from .voxels import VoxelGrid, read_voxel_grid
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
@@ -91,10 +92,13 @@ def _sphere_directions(n: int) -> np.ndarray:
     return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
 
 
-def virtual_viewpoints(mesh, max_views: int = 16, spacing: float = 1.6, clearance: float = 0.35) -> np.ndarray:
+def virtual_viewpoints(mesh, max_views: int = 16, spacing: float = 1.6, clearance: float = 0.35,
+                       intersector=None) -> np.ndarray:
     """Where a scanner could have stood: points at eye height with room around them that are
     enclosed by the scan (most directions hit a surface). Falls back to a ring around the mesh
-    for scans that enclose nothing (a single object, an open scene)."""
+    for scans that enclose nothing (a single object, an open scene). ``intersector``: the
+    mesh's Embree ray intersector, when the caller has one already (building one costs about
+    half a second for a room)."""
     from scipy.spatial import cKDTree
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
@@ -114,7 +118,7 @@ def virtual_viewpoints(mesh, max_views: int = 16, spacing: float = 1.6, clearanc
         dirs = _sphere_directions(32)
         origins = np.repeat(candidates, len(dirs), axis=0)
         rays = np.tile(dirs, (len(candidates), 1))
-        hit = RayMeshIntersector(mesh).intersects_any(origins, rays).reshape(len(candidates), len(dirs))
+        hit = (intersector or RayMeshIntersector(mesh)).intersects_any(origins, rays).reshape(len(candidates), len(dirs))
         enclosed = hit.mean(1) >= 0.6
         picked = candidates[enclosed]
     if len(picked) > max_views:  # spread them out: farthest-point sampling
@@ -145,6 +149,11 @@ _CUBE_FACES = [
 ]
 
 
+# The same faces as (world axis, sign) of each camera axis: camera = world[:, axes] * signs.
+_CUBE_AXES = np.stack([np.abs(R).argmax(0) for R in _CUBE_FACES])
+_CUBE_SIGNS = np.stack([R[np.abs(R).argmax(0), range(3)] for R in _CUBE_FACES]).astype(np.float32)
+
+
 def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float = TRUNCATION,
                        viewpoints: np.ndarray | None = None, resolution: int = 192,
                        coarse_factor: int = 4) -> ScanSDF:
@@ -157,12 +166,13 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
     import trimesh
 
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    views = virtual_viewpoints(tm) if viewpoints is None else np.asarray(viewpoints, dtype=np.float64)
     # A slightly wider than 90 degree cube map leaves no seams between its faces.
     camera = Camera(width=resolution, height=resolution, fov_x_deg=92.0, min_range=0.05,
                     max_range=float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) + 1.0)
     renderer = DepthRenderer(tm, camera)
-    cube_maps = [[renderer.depth_and_normals(R, eye) for R in _CUBE_FACES] for eye in views]
+    views = (virtual_viewpoints(tm, intersector=renderer.intersector) if viewpoints is None
+             else np.asarray(viewpoints, dtype=np.float64))
+    cube_maps = map_in_threads(lambda eye: [renderer.depth_and_normals(R, eye) for R in _CUBE_FACES], views)
 
     margin = truncation + 2 * voxel
     lo = np.asarray(mesh.vertices).min(0) - margin
@@ -197,7 +207,15 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
 
 
 def _observe(points: np.ndarray, views: np.ndarray, cube_maps, camera: Camera, truncation: float):
-    """(observed, seen free) for each point, from every viewpoint's cube map.
+    """(observed, seen free) for each point, from every viewpoint's cube map (the points split
+    between the threads: numpy's work on large arrays runs outside the GIL)."""
+    parts = map_in_threads(lambda chunk: _observe_points(chunk, views, cube_maps, camera, truncation),
+                           np.array_split(np.asarray(points, dtype=np.float32), thread_count()))
+    return np.concatenate([o for o, _ in parts]), np.concatenate([f for _, f in parts])
+
+
+def _observe_points(points: np.ndarray, views: np.ndarray, cube_maps, camera: Camera, truncation: float):
+    """:func:`_observe` for one chunk of points.
 
     A point is seen free when it lies in front of the surface its pixel sees, and observed
     when it also may lie up to the truncation behind it. Where the ray and the seen
@@ -207,32 +225,29 @@ def _observe(points: np.ndarray, views: np.ndarray, cube_maps, camera: Camera, t
     observed = np.zeros(len(points), dtype=bool)
     free = np.zeros(len(points), dtype=bool)
     f, c = np.float32(camera.focal), np.float32(camera.width / 2)
+    rows = np.arange(len(points))
     for eye, faces in zip(views, cube_maps):
+        depth = np.stack([d for d, _ in faces]).astype(np.float32)           # (6, H, W)
+        normals = np.stack([n for _, n in faces]).astype(np.float32)         # (6, H, W, 3)
         rel = points - eye.astype(np.float32)
-        a = np.abs(rel)
-        axis = np.argmax(a, axis=1)
-        face = 2 * axis + (np.take_along_axis(rel, axis[:, None], 1)[:, 0] < 0)
-        for k, (R, (depth, normals)) in enumerate(zip(_CUBE_FACES, faces)):
-            idx = np.flatnonzero(face == k)
-            if len(idx) == 0:
-                continue
-            cam = rel[idx] @ R.astype(np.float32)
-            z = cam[:, 2]
-            u = np.clip((cam[:, 0] / z * f + c).astype(np.int32), 0, camera.width - 1)
-            v = np.clip((cam[:, 1] / z * f + c).astype(np.int32), 0, camera.height - 1)
-            d = depth[v, u].astype(np.float32)
-            n = normals[v, u].astype(np.float32)
-            projective = d - z
-            hx, hy = (u + 0.5 - c) / f * d, (v + 0.5 - c) / f * d
-            plane = (cam[:, 0] - hx) * n[:, 0] + (cam[:, 1] - hy) * n[:, 1] + (z - d) * n[:, 2]
-            agree = (np.sign(plane) == np.sign(projective)) | (np.abs(projective) > truncation)
-            seen = (d > 0) & (projective > -truncation) & agree
-            observed[idx[seen]] = True
-            free[idx[seen & (projective > 0)]] = True
-            # A ray that hit nothing within range saw free space all along it.
-            nothing = (d == 0) & (z < camera.max_range)
-            observed[idx[nothing]] = True
-            free[idx[nothing]] = True
+        axis = np.argmax(np.abs(rel), axis=1)
+        face = 2 * axis + (rel[rows, axis] < 0)
+        # Each face's camera frame is a signed permutation of the world's axes.
+        cam = np.take_along_axis(rel, _CUBE_AXES[face], 1) * _CUBE_SIGNS[face]
+        z = cam[:, 2]
+        u = np.clip((cam[:, 0] / z * f + c).astype(np.int32), 0, camera.width - 1)
+        v = np.clip((cam[:, 1] / z * f + c).astype(np.int32), 0, camera.height - 1)
+        d = depth[face, v, u]
+        n = normals[face, v, u]
+        projective = d - z
+        hx, hy = (u + 0.5 - c) / f * d, (v + 0.5 - c) / f * d
+        plane = (cam[:, 0] - hx) * n[:, 0] + (cam[:, 1] - hy) * n[:, 1] + (z - d) * n[:, 2]
+        agree = (np.sign(plane) == np.sign(projective)) | (np.abs(projective) > truncation)
+        seen = (d > 0) & (projective > -truncation) & agree
+        # A ray that hit nothing within range saw free space all along it.
+        nothing = (d == 0) & (z < camera.max_range)
+        observed |= seen | nothing
+        free |= (seen & (projective > 0)) | nothing
     return observed, free
 
 
@@ -245,14 +260,56 @@ def _surface_samples(mesh, spacing: float = 0.01) -> np.ndarray:
 
 
 def _near_surface(samples: np.ndarray, grid2world: np.ndarray, shape, radius_voxels: float) -> np.ndarray:
-    """Voxels within ``radius_voxels`` of a voxel holding surface: a Euclidean distance transform."""
-    from scipy.ndimage import distance_transform_edt
-
+    """Voxels within ``radius_voxels`` (centre to centre) of a voxel holding surface."""
     ijk = np.round((samples - grid2world[:3, 3]) / np.diag(grid2world)[:3]).astype(np.int64)
     ijk = ijk[np.all((ijk >= 0) & (ijk < np.array(shape)), axis=1)]
-    free = np.ones(shape, dtype=bool)
-    free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
-    return distance_transform_edt(free) <= radius_voxels
+    surface = np.zeros(shape, dtype=bool)
+    surface[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    return ball_dilation(surface, radius_voxels)
+
+
+def ball_dilation(mask: np.ndarray, radius: float) -> np.ndarray:
+    """The voxels within ``radius`` (Euclidean, centre to centre) of a True voxel of a 3D mask:
+    the same set as a Euclidean distance transform thresholded at ``radius``, at a fifth of
+    its time on a scan's grid. The ball is built from runs along the last axis (prefix
+    sums), then discs from shifted runs, then the ball from shifted discs."""
+    if radius < 0:
+        return np.zeros(mask.shape, dtype=bool)
+    r2, reach = radius * radius, int(np.floor(radius))
+    # counts[..., reach + j] = number of True voxels before index j along the last axis, for j
+    # from -reach (none) to n + reach (all), so that every run is a difference of two slices.
+    n = mask.shape[2]
+    counts = np.zeros(mask.shape[:2] + (n + 1 + 2 * reach,), dtype=np.int32)
+    np.cumsum(mask, axis=2, out=counts[:, :, reach + 1:reach + 1 + n])
+    counts[:, :, reach + 1 + n:] = counts[:, :, reach + n:reach + 1 + n]
+    runs = [counts[:, :, reach + e + 1:reach + e + 1 + n] > counts[:, :, reach - e:reach - e + n]
+            for e in range(reach + 1)]                                       # runs[e]: within e along the last axis
+
+    def or_shifted(out: np.ndarray, source: np.ndarray, shift: int, axis: int) -> None:
+        size = out.shape[axis]
+        if abs(shift) >= size:
+            return
+        to = [slice(None)] * 3
+        frm = [slice(None)] * 3
+        to[axis], frm[axis] = slice(max(shift, 0), size + min(shift, 0)), slice(max(-shift, 0), size - max(shift, 0))
+        out[tuple(to)] |= source[tuple(frm)]
+
+    discs = []                                                               # discs[|dx|]: over the last two axes
+    for dx in range(reach + 1):
+        disc = np.zeros_like(runs[0])
+        for dy in range(-reach, reach + 1):
+            left = r2 - dx * dx - dy * dy
+            if left >= 0:
+                e = int(np.sqrt(left))
+                e += (e + 1) ** 2 <= left  # the largest e with e^2 <= left, whichever way sqrt rounded
+                e -= e * e > left
+                or_shifted(disc, runs[e], dy, 1)
+        discs.append(disc)
+    ball = discs[0].copy()
+    for dx in range(1, reach + 1):
+        or_shifted(ball, discs[dx], dx, 0)
+        or_shifted(ball, discs[dx], -dx, 0)
+    return ball
 
 
 def _distance_to_surface(samples: np.ndarray, grid2world: np.ndarray, ijk: np.ndarray,
@@ -266,7 +323,7 @@ def _distance_to_surface(samples: np.ndarray, grid2world: np.ndarray, ijk: np.nd
     # Non-compact nodes (leaves bounded by their split planes, not shrunk to their points)
     # halve the queries' time on a scan's surface samples; the answer is the same exact one.
     tree = cKDTree(samples, balanced_tree=False, compact_nodes=False)
-    dist, _ = tree.query(centres, k=1, distance_upper_bound=truncation, workers=-1)
+    dist, _ = tree.query(centres, k=1, distance_upper_bound=truncation, workers=thread_count())
     return np.minimum(dist, truncation).astype(np.float32)
 
 

@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import DEMO
 from scan2cad.bench.oracle import OraclePredictor
@@ -245,6 +246,33 @@ def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
     assert np.median([np.abs(p.s / t.s - 1).max() for p, t in zip(refined, truths)]) < 0.09
     unchanged = refine_on_scan(demo_scan, starts, models, surfaces, RefineSettings(iterations=0))
     assert [p.as_dict() for p in unchanged] == [p.as_dict() for p in starts]
+
+
+def test_refinement_gradient_is_the_central_difference_of_the_trilinear_sdf(demo_scan):
+    from scipy.ndimage import map_coordinates
+
+    from scan2cad.core.refinement import _ScanVolume
+
+    rng = np.random.default_rng(3)
+    surface = demo_scan.surface_voxels()
+    # Near the surface (where the gradient matters) and at the grid's border (the zero padding).
+    ijk = np.vstack([surface[rng.choice(len(surface), 400)] + rng.uniform(-2, 2, (400, 3)),
+                     rng.uniform(-0.5, 1.0, (50, 3)) * np.array(demo_scan.shape)]).astype(np.float32)
+    residual, gradient, seen = _ScanVolume(demo_scan).residuals(torch.from_numpy(
+        demo_scan.grid_to_world(ijk)).float()[None])
+    sdf = np.where(demo_scan.known, demo_scan.sdf, -demo_scan.truncation)
+
+    def trilinear(points):
+        return map_coordinates(sdf, points.T.astype(np.float64), order=1, mode="constant", cval=0.0)
+
+    scale = demo_scan.truncation
+    expected_gradient = np.stack([trilinear(ijk + 0.5 * e) - trilinear(ijk - 0.5 * e) for e in np.eye(3)], 1)
+    seen = seen[0].numpy().astype(bool)
+    assert 300 < seen.sum() < len(ijk)
+    np.testing.assert_allclose(residual[0].numpy()[seen], trilinear(ijk)[seen] / scale, atol=1e-5)
+    np.testing.assert_allclose(gradient[0].numpy()[seen], expected_gradient[seen] / (demo_scan.voxel * scale),
+                               atol=2e-3)
+    assert np.all(residual[0].numpy()[~seen] == 0) and np.all(gradient[0].numpy()[~seen] == 0)
 
 
 def test_shortlist_keeps_everything_within_budget_and_else_each_models_best():

@@ -257,3 +257,17 @@ def test_stages_run_on_a_real_format_scan_mesh():
 
     counts = keypoints_on_objects(kp.positions, _object_surfaces(data, id_scan))
     assert np.mean(counts >= 4) > 0.5 and len(counts) == len(annotation.models)
+
+
+@pytest.mark.parametrize("radius", [0.0, 1.0, 2.5, 6.5])
+def test_ball_dilation_is_the_thresholded_distance_transform(radius):
+    from scipy.ndimage import distance_transform_edt
+
+    from scan2cad.core.scan_sdf import ball_dilation
+
+    rng = np.random.default_rng(int(radius * 10))
+    mask = rng.random((23, 17, 30)) < 0.004
+    mask[0, 16, 29] = mask[22, 0, 0] = True  # at the corners, where the shifts are clipped
+    expected = distance_transform_edt(~mask) <= radius
+    assert 0 < expected.sum() < mask.size
+    np.testing.assert_array_equal(ball_dilation(mask, radius), expected)

@@ -1,0 +1,27 @@
+"""The threads a stage may use for numpy and scipy work that releases the GIL (large ufuncs,
+ndimage filters, Embree ray casts): as many as torch may use, which is the one setting a
+process's thread budget lives in (``scan2cad train --threads``, each batch-conversion
+worker's share)."""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterable, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def thread_count() -> int:
+    import torch
+
+    return max(1, torch.get_num_threads())
+
+
+def map_in_threads(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
+    """``[function(item) for item in items]``, in order, spread over :func:`thread_count` threads."""
+    items = list(items)
+    workers = min(thread_count(), len(items))
+    if workers <= 1:
+        return [function(item) for item in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(function, items))
