@@ -1,6 +1,7 @@
 """Scan SDFs, CAD distance fields, Harris keypoints and training samples, on analytic shapes
 and on the project's data."""
 import json
+import time
 
 import numpy as np
 import pytest
@@ -271,3 +272,28 @@ def test_ball_dilation_is_the_thresholded_distance_transform(radius):
     expected = distance_transform_edt(~mask) <= radius
     assert 0 < expected.sum() < mask.size
     np.testing.assert_array_equal(ball_dilation(mask, radius), expected)
+
+
+def test_threaded_work_keeps_to_torchs_thread_budget():
+    import threading
+
+    import torch
+
+    from scan2cad.core.threads import map_in_threads
+
+    def where(i):
+        time.sleep(0.05)  # long enough that one thread cannot take every item
+        return i * i, threading.get_ident()
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        results = map_in_threads(where, range(6))
+        assert [r for r, _ in results] == [i * i for i in range(6)]
+        assert {t for _, t in results} == {threading.get_ident()}
+        torch.set_num_threads(2)
+        results = map_in_threads(where, range(6))
+        assert [r for r, _ in results] == [i * i for i in range(6)]
+        assert len({t for _, t in results}) == 2 and threading.get_ident() not in {t for _, t in results}
+    finally:
+        torch.set_num_threads(before)
