@@ -172,6 +172,10 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
     renderer = DepthRenderer(tm, camera)
     views = (virtual_viewpoints(tm, intersector=renderer.intersector) if viewpoints is None
              else np.asarray(viewpoints, dtype=np.float64))
+    # The Embree scene and the face normals are built on first use: once, here, not by
+    # every render thread at the same time.
+    renderer.intersector.intersects_any(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
+    _ = tm.face_normals
     cube_maps = map_in_threads(lambda eye: [renderer.depth_and_normals(R, eye) for R in _CUBE_FACES], views)
 
     margin = truncation + 2 * voxel
