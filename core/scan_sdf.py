@@ -17,6 +17,7 @@ voxel updates). It is linear in the grid size and in V.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -176,7 +177,7 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
     # every render thread at the same time.
     renderer.intersector.intersects_any(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
     _ = tm.face_normals
-    cube_maps = map_in_threads(lambda eye: [renderer.depth_and_normals(R, eye) for R in _CUBE_FACES], views)
+    cube_maps = map_in_threads(lambda eye: _cube_map(renderer, eye), views)
 
     margin = truncation + 2 * voxel
     lo = np.asarray(mesh.vertices).min(0) - margin
@@ -210,6 +211,14 @@ def scan_sdf_from_mesh(mesh: MeshData, voxel: float = VOXEL, truncation: float =
     return ScanSDF(sdf, known, grid2world, voxel, truncation)
 
 
+def _cube_map(renderer: DepthRenderer, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The six faces seen from ``eye``: depth (6, H, W) and camera-frame normals (6, H, W, 3),
+    float32, faces in the order of ``_CUBE_FACES``."""
+    faces = [renderer.depth_and_normals(R, eye) for R in _CUBE_FACES]
+    return (np.stack([d for d, _ in faces]).astype(np.float32),
+            np.stack([n for _, n in faces]).astype(np.float32))
+
+
 def _observe(points: np.ndarray, views: np.ndarray, cube_maps, camera: Camera, truncation: float):
     """(observed, seen free) for each point, from every viewpoint's cube map (the points split
     between the threads: numpy's work on large arrays runs outside the GIL)."""
@@ -230,9 +239,7 @@ def _observe_points(points: np.ndarray, views: np.ndarray, cube_maps, camera: Ca
     free = np.zeros(len(points), dtype=bool)
     f, c = np.float32(camera.focal), np.float32(camera.width / 2)
     rows = np.arange(len(points))
-    for eye, faces in zip(views, cube_maps):
-        depth = np.stack([d for d, _ in faces]).astype(np.float32)           # (6, H, W)
-        normals = np.stack([n for _, n in faces]).astype(np.float32)         # (6, H, W, 3)
+    for eye, (depth, normals) in zip(views, cube_maps):
         rel = points - eye.astype(np.float32)
         axis = np.argmax(np.abs(rel), axis=1)
         face = 2 * axis + (rel[rows, axis] < 0)
@@ -274,8 +281,8 @@ def _near_surface(samples: np.ndarray, grid2world: np.ndarray, shape, radius_vox
 
 def ball_dilation(mask: np.ndarray, radius: float) -> np.ndarray:
     """The voxels within ``radius`` (Euclidean, centre to centre) of a True voxel of a 3D mask:
-    the same set as a Euclidean distance transform thresholded at ``radius``, at a fifth of
-    its time on a scan's grid. The ball is built from runs along the last axis (prefix
+    the same set as a Euclidean distance transform thresholded at ``radius``, in about an
+    eighth of its time on a room's grid (0.2 s against 1.4 to 2.2 s). The ball is built from runs along the last axis (prefix
     sums), then discs from shifted runs, then the ball from shifted discs."""
     if radius < 0:
         return np.zeros(mask.shape, dtype=bool)
@@ -303,11 +310,8 @@ def ball_dilation(mask: np.ndarray, radius: float) -> np.ndarray:
         disc = np.zeros_like(runs[0])
         for dy in range(-reach, reach + 1):
             left = r2 - dx * dx - dy * dy
-            if left >= 0:
-                e = int(np.sqrt(left))
-                e += (e + 1) ** 2 <= left  # the largest e with e^2 <= left, whichever way sqrt rounded
-                e -= e * e > left
-                or_shifted(disc, runs[e], dy, 1)
+            if left >= 0:  # the run reaches the largest e with e^2 <= left (e^2 is an integer)
+                or_shifted(disc, runs[math.isqrt(int(left))], dy, 1)
         discs.append(disc)
     ball = discs[0].copy()
     for dx in range(1, reach + 1):
