@@ -43,7 +43,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
-from .geometry import affine_inverse, transform_points
+from .geometry import affine_inverse
 from .scan_sdf import ScanSDF
 
 
@@ -80,66 +80,109 @@ def cad_surface_points(df: np.ndarray, level: float = 1.0) -> np.ndarray:
     return df_centres()[np.asarray(df).reshape(-1) < level]
 
 
-def fit_in_scan(scan: ScanSDF, surface_cad: np.ndarray, pose_matrix: np.ndarray,
-                fit_distance: float = 1.5) -> Fit:
-    """How the CAD surface points, posed by ``pose_matrix`` (CAD -> scan), agree with the scan
-    (the inlier share counts points within ``fit_distance`` voxels of the scan surface)."""
-    if len(surface_cad) == 0:
-        return Fit(0.0, float(scan.truncation ** 2), 0.0)
-    values, known = scan.sample(transform_points(pose_matrix, surface_cad))
-    seen = known & (values > -scan.truncation)
-    misfit = float(np.mean(np.where(seen, values, 0.0) ** 2))
-    inliers = seen & (np.abs(values) < fit_distance * scan.voxel)
-    return Fit(float(seen.mean()), misfit, float(1 - np.sqrt(misfit) / scan.truncation), float(inliers.mean()))
+# The candidates of one model are mapped into the scan together, in chunks of about this many
+# points (a few tens of MB of float64 at a time).
+_POINTS_PER_CHUNK = 1 << 20
+
+
+def _by_model(models: list[int], points_per_candidate) -> list[tuple[int, np.ndarray]]:
+    """(model, candidate indices) chunks, each model's candidates together."""
+    models = np.asarray(models, dtype=np.int64).reshape(-1)
+    out = []
+    for m in np.unique(models):
+        idx = np.flatnonzero(models == m)
+        step = max(1, _POINTS_PER_CHUNK // max(1, points_per_candidate(int(m))))
+        out += [(int(m), idx[i:i + step]) for i in range(0, len(idx), step)]
+    return out
+
+
+def _posed(matrices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(C, K, 3): points (K, 3), or (C, K, 3) one set per matrix, under each 4x4 of (C, 4, 4)."""
+    return points @ matrices[:, :3, :3].transpose(0, 2, 1) + matrices[:, None, :3, 3]
+
+
+def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarray], models: list[int],
+                 fit_distance: float = 1.5) -> list[Fit]:
+    """How each candidate's CAD surface points (``surfaces[models[i]]``, posed by ``poses[i]``,
+    CAD -> scan) agree with the scan (the inlier share counts points within ``fit_distance``
+    voxels of the scan surface)."""
+    fits: list[Fit | None] = [None] * len(poses)
+    for m, chunk in _by_model(models, lambda m: len(surfaces[m])):
+        points = np.asarray(surfaces[m], dtype=np.float64)
+        if len(points) == 0:
+            for i in chunk:
+                fits[i] = Fit(0.0, float(scan.truncation ** 2), 0.0)
+            continue
+        world = _posed(np.stack([np.asarray(poses[i], dtype=np.float64) for i in chunk]), points)
+        values, known = scan.sample(world.reshape(-1, 3))
+        values, known = values.reshape(len(chunk), -1), known.reshape(len(chunk), -1)
+        seen = known & (values > -scan.truncation)
+        misfit = np.mean(np.where(seen, values, 0.0) ** 2, axis=1)
+        inliers = np.mean(seen & (np.abs(values) < fit_distance * scan.voxel), axis=1)
+        observed = seen.mean(axis=1)
+        for c, i in enumerate(chunk):
+            fits[i] = Fit(float(observed[c]), float(misfit[c]), 1 - np.sqrt(float(misfit[c])) / scan.truncation,
+                          float(inliers[c]))
+    return fits
 
 
 class ScanSurface:
-    """The observed surface voxels of a scan, for :func:`explained_share`, looked up by box."""
+    """The observed surface voxels of a scan, for :func:`explained_shares`, looked up by box."""
 
     def __init__(self, scan: ScanSDF):
         self.scan = scan
         self.mask = scan.known & (np.abs(scan.sdf) <= scan.voxel)   # scan.surface_voxels(), as a grid
         self.voxel = scan.voxel
 
-    def points_near(self, corners: np.ndarray) -> np.ndarray:
-        """Centres (scan frame) of the surface voxels in the grid-aligned box around ``corners``
-        (a slice of the grid: on the demo room about half the time of a KD-tree's ball query
-        and the index list it returns)."""
-        grid = self.scan.world_to_grid(corners)
-        lo = np.maximum(np.floor(grid.min(0)).astype(int), 0)
-        hi = np.minimum(np.ceil(grid.max(0)).astype(int) + 1, self.mask.shape)
-        if np.any(hi <= lo):
-            return np.zeros((0, 3))
-        ijk = np.argwhere(self.mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]) + lo
-        return self.scan.grid_to_world(ijk)
+    def voxels_near(self, corners: np.ndarray) -> list[np.ndarray]:
+        """Per box (corners (C, 8, 3), scan frame), the grid indices of the surface voxels in the
+        grid-aligned box around it (a slice of the grid: on the demo room about half the time
+        of a KD-tree's ball query and the index list it returns)."""
+        grid = self.scan.world_to_grid(corners.reshape(-1, 3)).reshape(corners.shape)
+        lo = np.maximum(np.floor(grid.min(1)).astype(int), 0)
+        hi = np.minimum(np.ceil(grid.max(1)).astype(int) + 1, self.mask.shape)
+        out = []
+        for (a, b, c), (d, e, f) in zip(lo.tolist(), hi.tolist()):
+            if d <= a or e <= b or f <= c:
+                out.append(np.zeros((0, 3), dtype=np.int64))
+            else:
+                out.append(np.argwhere(self.mask[a:d, b:e, c:f]) + (a, b, c))
+        return out
 
 
 _BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
-def explained_share(surface: ScanSurface, df: np.ndarray, center: np.ndarray, half_extents: np.ndarray,
-                    pose_matrix: np.ndarray, fit_distance: float = 1.5) -> float:
-    """Of the scan's surface voxels inside the posed CAD box (``fit_distance`` scan voxels in
-    from its faces), the share within ``fit_distance`` scan voxels of the CAD surface (its
-    32^3 distance field, trilinear)."""
-    center = np.asarray(center, dtype=np.float64)
-    half = np.asarray(half_extents, dtype=np.float64)
-    near = surface.points_near(transform_points(pose_matrix, center + _BOX_CORNERS * half))
-    if not len(near):
-        return 0.0
-    local = transform_points(affine_inverse(pose_matrix), near)
+def explained_shares(surface: ScanSurface, dfs: list[np.ndarray], boxes: list[tuple[np.ndarray, np.ndarray]],
+                     poses: list[np.ndarray], models: list[int], fit_distance: float = 1.5) -> np.ndarray:
+    """Per candidate: of the scan's surface voxels inside its posed CAD box (``fit_distance``
+    scan voxels in from its faces), the share within ``fit_distance`` scan voxels of the CAD
+    surface (its model's 32^3 distance field, trilinear). Candidate i is model ``models[i]``
+    (box ``boxes[m]``: centre, half extents, raw CAD frame) posed by ``poses[i]``."""
+    shares = np.zeros(len(poses))
+    if not len(poses):
+        return shares
+    matrices = np.stack([np.asarray(M, dtype=np.float64) for M in poses])
+    centre = np.array([np.asarray(boxes[m][0], dtype=np.float64) for m in models]).reshape(-1, 3)
+    half = np.array([np.asarray(boxes[m][1], dtype=np.float64) for m in models]).reshape(-1, 3)
+    near = surface.voxels_near(_posed(matrices, centre[:, None] + _BOX_CORNERS * half[:, None]))
     # Only the box's inside, a fit distance in from each face: the floor under a table, the
     # wall behind a cabinet and the desk under a screen lie on the faces, belong to no model
     # and would count against every one.
-    scale = np.linalg.norm(pose_matrix[:3, :3], axis=0)
+    scale = np.linalg.norm(matrices[:, :3, :3], axis=1)                        # (C, 3) per CAD axis
     inner = np.maximum(half - fit_distance * surface.voxel / scale, 0.5 * half)
-    local = local[np.all(np.abs(local - center) <= inner, axis=1)]
-    if not len(local):
-        return 0.0
-    distance = map_coordinates(df, cad_to_df_grid(local).T, order=1, mode="nearest")
-    # DF voxels to metres: the model's mean scale times the DF voxel (the scale is near uniform).
-    metres = distance * DF_VOXEL * float(np.mean(scale))
-    return float(np.mean(metres < fit_distance * surface.voxel))
+    limit = fit_distance * surface.voxel / (DF_VOXEL * scale.mean(1))          # in DF voxels, per candidate
+    grid2world = surface.scan.grid2world
+    for i, ijk in enumerate(near):
+        if not len(ijk):
+            continue
+        to_local = affine_inverse(matrices[i]) @ grid2world                    # grid index -> raw CAD frame
+        local = ijk @ to_local[:3, :3].T + to_local[:3, 3]
+        local = local[np.all(np.abs(local - centre[i]) <= inner[i], axis=1)]
+        if len(local):
+            distance = map_coordinates(dfs[models[i]], cad_to_df_grid(local).T, order=1, mode="nearest")
+            shares[i] = np.mean(distance < limit[i])
+    return shares
 
 
 # The slab in front of a box, in box units across its front face (x, y) and metres out from it.
@@ -148,17 +191,22 @@ _FRONT_DEPTHS = np.linspace(0.05, 0.3, 5)
 _FRONT_GRID = np.array([[x, y, d] for x in _FRONT_ACROSS for y in _FRONT_ACROSS for d in _FRONT_DEPTHS])
 
 
-def front_openness(scan: ScanSDF, center: np.ndarray, half_extents: np.ndarray, pose_matrix: np.ndarray) -> float:
-    """Share of a slab 5 to 30 cm in front of the posed CAD box (its raw frame's -Z face, the
-    ShapeNet front) that the scan observed as free space (more than a voxel from any surface)."""
-    center = np.asarray(center, dtype=np.float64)
-    half = np.asarray(half_extents, dtype=np.float64)
-    depth_scale = float(np.linalg.norm(pose_matrix[:3, 2]))   # CAD units -> metres along Z
-    local = np.empty_like(_FRONT_GRID)
-    local[:, :2] = center[:2] + _FRONT_GRID[:, :2] * half[:2]
-    local[:, 2] = center[2] - half[2] - _FRONT_GRID[:, 2] / depth_scale
-    values, known = scan.sample(transform_points(pose_matrix, local))
-    return float(np.mean(known & (values > scan.voxel)))
+def front_openness(scan: ScanSDF, boxes: list[tuple[np.ndarray, np.ndarray]], poses: list[np.ndarray],
+                   models: list[int]) -> np.ndarray:
+    """Per candidate, the share of a slab 5 to 30 cm in front of its posed CAD box (the raw
+    frame's -Z face, the ShapeNet front) that the scan observed as free space (more than a
+    voxel from any surface)."""
+    if not len(poses):
+        return np.zeros(0)
+    matrices = np.stack([np.asarray(M, dtype=np.float64) for M in poses])
+    centre = np.array([np.asarray(boxes[m][0], dtype=np.float64) for m in models]).reshape(-1, 3)
+    half = np.array([np.asarray(boxes[m][1], dtype=np.float64) for m in models]).reshape(-1, 3)
+    depth_scale = np.linalg.norm(matrices[:, :3, 2], axis=1)                  # CAD units -> metres along Z
+    local = np.empty((len(poses),) + _FRONT_GRID.shape)
+    local[..., :2] = centre[:, None, :2] + _FRONT_GRID[:, :2] * half[:, None, :2]
+    local[..., 2] = (centre[:, 2] - half[:, 2])[:, None] - _FRONT_GRID[:, 2] / depth_scale[:, None]
+    values, known = scan.sample(_posed(matrices, local).reshape(-1, 3))
+    return np.mean((known & (values > scan.voxel)).reshape(len(poses), -1), axis=1)
 
 
 def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list | None = None,
@@ -173,7 +221,7 @@ def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list
         group = groups[i] if groups is not None else None
         if caps is not None and caps[i] is not None and used.get(group, 0) >= caps[i]:
             continue
-        if all(np.linalg.norm(centres[i] - centres[k]) >= radius for k in kept):
+        if not kept or np.linalg.norm(centres[kept] - centres[i], axis=1).min() >= radius:
             kept.append(i)
             used[group] = used.get(group, 0) + 1
     return kept
@@ -190,25 +238,27 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     frame), ``dfs[m]`` its 32^3 distance field and ``caps[m]`` how many of its candidates may be
     kept at most (None: no limit). ``supports[i]``: how many correspondences candidate i
     explains (None: 1 each), which weighs its rank and meets ``settings.min_support``."""
-    fits = [fit_in_scan(scan, surfaces[m], M, settings.fit_distance) for M, m in zip(poses, models)]
+    if not len(poses):
+        return [], []
+    fits = fits_in_scan(scan, surfaces, poses, models, settings.fit_distance)
     support = np.ones(len(poses)) if supports is None else np.asarray(supports, dtype=np.float64)
     ok = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
           and f.confidence >= settings.min_confidence and support[i] >= settings.min_support]
     # The explained share costs a neighbourhood query: only for candidates still in the running.
-    scan_surface = ScanSurface(scan)
-    for i in ok:
-        fits[i].explained_share = explained_share(scan_surface, dfs[models[i]], *boxes[models[i]], poses[i],
-                                                  settings.fit_distance)
+    shares = explained_shares(ScanSurface(scan), dfs, boxes, [poses[i] for i in ok], [models[i] for i in ok],
+                              settings.fit_distance)
+    for i, share in zip(ok, shares):
+        fits[i].explained_share = float(share)
     ok = [i for i in ok if fits[i].surface_fit >= settings.min_surface_fit]
-    for i in ok:
-        fits[i].front_openness = front_openness(scan, *boxes[models[i]], poses[i])
+    for i, share in zip(ok, front_openness(scan, boxes, [poses[i] for i in ok], [models[i] for i in ok])):
+        fits[i].front_openness = float(share)
     # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
     # models, true correspondences are decisive) and, as a tie-break, by the open space in front.
     rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
             * np.exp(settings.front_weight * np.array([f.front_openness for f in fits])))
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
-    centres = np.array([transform_points(M, np.asarray(boxes[m][0], dtype=np.float64)[None])[0]
-                        for M, m in zip(poses, models)]).reshape(-1, 3)
+    centres = _posed(np.stack(poses).astype(np.float64),
+                     np.array([boxes[m][0] for m in models], dtype=np.float64).reshape(-1, 1, 3))[:, 0]
     kept = suppress(centres, order, settings.suppression_radius, list(models),
                     [caps[m] for m in models] if caps is not None else None)
     if settings.max_objects is not None:

@@ -11,13 +11,13 @@ from conftest import DEMO
 from scan2cad.bench.oracle import OraclePredictor
 from scan2cad.core.alignment import (UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models, heatmap_peaks,
                                     two_point_starts)
-from scan2cad.core.cad_df import cad_to_df_grid
+from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
-from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_share, fit_in_scan,
+from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
                                   front_openness, prune)
 from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
@@ -166,13 +166,14 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
     on_floor = upright_pose(0, [0, 0, 0.5 - 1 / 60], [1, 1, 1]).matrix()  # the plate lies on the floor
     floating = upright_pose(0, [0, 0, 0.62], [1, 1, 1]).matrix()    # 12 cm above it, in free space
     buried = upright_pose(0, [0, 0, -0.5], [1, 1, 1]).matrix()      # under the floor, unseen
-    fits = [fit_in_scan(scan, surface, M) for M in (on_floor, floating, buried)]
+    fits = fits_in_scan(scan, [surface], [on_floor, floating, buried], [0, 0, 0])
     assert fits[0].confidence > 0.9 and fits[0].observed_share > 0.99 and fits[0].inlier_share > 0.99
     assert fits[1].confidence < 0.3 and fits[1].inlier_share == 0.0 and fits[2].observed_share == 0.0
     # The scan's floor inside the plate's box lies on the plate; none of it is in the floating one's box.
     box = (np.array([0.0, -0.5 + 1 / 60, 0.0]), np.array([0.5, 0.1, 0.5]))
     floor = ScanSurface(scan)
-    assert explained_share(floor, df, *box, on_floor) > 0.99 and explained_share(floor, df, *box, floating) == 0.0
+    shares = explained_shares(floor, [df], [box], [on_floor, floating], [0, 0])
+    assert shares[0] > 0.99 and shares[1] == 0.0
     # Ranked by surface fit; the buried one is rejected; the floating one is within 0.3 m of the
     # plate on the floor and is suppressed, unless the radius is smaller.
     candidates = [floating, buried, on_floor]
@@ -193,6 +194,52 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
         assert kept == order
 
 
+def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch):
+    """The figures come out of chunks of candidates grouped by model: each must be what that
+    candidate alone gives, computed point by point here."""
+    import scan2cad.core.pruning as pruning
+    from scipy.ndimage import map_coordinates
+
+    monkeypatch.setattr(pruning, "_POINTS_PER_CHUNK", 3000)     # several chunks a model
+    scan = _box_scan()
+    rng = np.random.default_rng(4)
+    plate = np.broadcast_to(np.abs(np.arange(32) - 1.0)[None, :, None], (32, 32, 32)).astype(np.float32)
+    ball = np.abs(np.linalg.norm(np.indices((32,) * 3) - 15.5, axis=0) - 9).astype(np.float32)
+    dfs = [plate, ball]
+    surfaces = [cad_surface_points(df) for df in dfs]
+    boxes = [(np.array([0.0, -0.5 + 1 / 60, 0.0]), np.array([0.5, 0.1, 0.5])), (np.zeros(3), np.full(3, 0.3))]
+    models = [1, 0, 0, 1, 0, 1, 0, 0]
+    poses = []
+    for m in models:   # resting on the floor, give or take a few centimetres: partial fits
+        scale = rng.uniform(0.8, 1.25, 3)
+        height = (0.5 - 1 / 60 if m == 0 else 0.3) * scale[1] + rng.uniform(-0.05, 0.05)
+        poses.append(upright_pose(rng.uniform(0, 360), [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), height],
+                                  scale).matrix())
+    fits = fits_in_scan(scan, surfaces, poses, models)
+    shares = explained_shares(ScanSurface(scan), dfs, boxes, poses, models)
+    openness = front_openness(scan, boxes, poses, models)
+    surface_voxels = scan.grid_to_world(scan.surface_voxels())
+    for M, m, fit, share, open_share in zip(poses, models, fits, shares, openness):
+        values, known = scan.sample(surfaces[m] @ M[:3, :3].T + M[:3, 3])
+        seen = known & (values > -scan.truncation)
+        assert fit.observed_share == pytest.approx(seen.mean())
+        assert fit.misfit == pytest.approx(np.mean(np.where(seen, values, 0.0) ** 2))
+        assert fit.inlier_share == pytest.approx(np.mean(seen & (np.abs(values) < 1.5 * scan.voxel)))
+        centre, half = boxes[m]
+        local = (surface_voxels - M[:3, 3]) @ np.linalg.inv(M[:3, :3]).T
+        scale = np.linalg.norm(M[:3, :3], axis=0)
+        inner = np.maximum(half - 1.5 * scan.voxel / scale, 0.5 * half)
+        local = local[np.all(np.abs(local - centre) <= inner, axis=1)]
+        metres = map_coordinates(dfs[m], cad_to_df_grid(local).T, order=1, mode="nearest") * scale.mean() * DF_VOXEL
+        assert share == pytest.approx(np.mean(metres < 1.5 * scan.voxel) if len(local) else 0.0)
+        front = np.array([[x, y, 0.0] for x in np.linspace(-0.8, 0.8, 7) for y in np.linspace(-0.8, 0.8, 7)])
+        slab = np.concatenate([centre + front * half - [0, 0, half[2] + d / scale[2]] for d in np.linspace(0.05, 0.3, 5)])
+        values, known = scan.sample(slab @ M[:3, :3].T + M[:3, 3])
+        assert open_share == pytest.approx(np.mean(known & (values > scan.voxel)))
+    # Figures that tell the candidates apart, so that a mix-up would show.
+    assert len({(round(f.inlier_share, 6), round(x, 6), round(y, 6)) for f, x, y in zip(fits, shares, openness)}) >= 5
+
+
 def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first():
     scan = _box_scan(axis=1, level=0.5, side=-1.0)   # a wall at y = 0.5: the room (y < 0.5) seen and free
     # A thin upright plate (a screen) at CAD z = 1/30, flat against the wall in both poses:
@@ -206,8 +253,9 @@ def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first()
         poses.append(upright_pose(yaw, np.array([0.0, 0.5, 0.2]) - R @ box[0], [1, 1, 1]).matrix())
     facing = [P[1, :3] @ np.array([0, 0, -1.0]) < 0 for P in poses]   # front towards -y: the room
     room, wall = (0, 1) if facing[0] else (1, 0)
-    assert front_openness(scan, *box, poses[room]) > 0.99 and front_openness(scan, *box, poses[wall]) == 0.0
-    fits = [fit_in_scan(scan, surface, P) for P in poses]
+    openness = front_openness(scan, [box], [poses[room], poses[wall]], [0, 0])
+    assert openness[0] > 0.99 and openness[1] == 0.0
+    fits = fits_in_scan(scan, [surface], poses, [0, 0])
     assert all(f.inlier_share > 0.99 for f in fits)
     ordered = [poses[wall], poses[room]]   # the wall-facing one first: only the tie-break moves it
     kept, fits = prune(scan, ordered, [0, 0], [surface], [box], [df])
