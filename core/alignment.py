@@ -312,8 +312,8 @@ def two_point_starts(m: ModelCorrespondences, scale: np.ndarray, settings: Align
     for h in np.argsort(-support, kind="stable"):
         if len(chosen) == settings.two_point_starts:
             break
-        if all(np.linalg.norm(t[h] - t[c]) > 0.15 or abs(np.angle(np.exp(1j * (yaw[h] - yaw[c])))) > np.radians(20)
-               for c in chosen):
+        if not chosen or np.all((np.linalg.norm(t[chosen] - t[h], axis=1) > 0.15)
+                                | (np.abs(np.angle(np.exp(1j * (yaw[chosen] - yaw[h])))) > np.radians(20))):
             chosen.append(int(h))
     return [(R[h], t[h]) for h in chosen]
 
@@ -372,14 +372,14 @@ def align_models(models: list[ModelCorrespondences], settings: AlignSettings = A
         R, t, logs, r = problem.solve(R, t, logs)
     energy = problem.per_restart(r ** 2).numpy()
     quats = matrix_to_quat(R.double().numpy())                               # (M, K, 4), all at once
+    t, scales = t.double().numpy(), np.exp(logs.double().numpy())
     hit = (1 - r.numpy()) >= 0.5                                             # (P, K)
-    pair_model = problem.pair_model.numpy()
     out = []
-    for i, m in enumerate(subset):
-        hits = hit[pair_model == i]                                          # (N_m, K)
+    for i, (m, (a, b)) in enumerate(zip(subset, problem.spans)):
+        hits = hit[a:b]                                                      # (N_m, K): model i's pairs
+        support = hits.sum(0)
+        compatibility = (np.asarray(m.compatibility, dtype=np.float64)[:, None] * hits).sum(0) / np.maximum(support, 1)
         for k in np.flatnonzero(valid[i]):
-            h = hits[:, k]
-            pose = Pose(t[i, k].double().numpy(), quats[i, k], np.exp(logs[i, k].double().numpy()))
-            out.append(Candidate(used[i], pose, float(energy[i, k]), int(h.sum()),
-                                 float(m.compatibility[h].mean()) if h.any() else 0.0))
+            out.append(Candidate(used[i], Pose(t[i, k], quats[i, k], scales[i, k]), float(energy[i, k]),
+                                 int(support[k]), float(compatibility[k])))
     return out
