@@ -372,7 +372,7 @@ def align_models(models: list[ModelCorrespondences], settings: AlignSettings = A
         R, t, logs, r = problem.solve(R, t, logs)
     energy = problem.per_restart(r ** 2).numpy()
     quats = matrix_to_quat(R.double().numpy())                               # (M, K, 4), all at once
-    t, scales = t.double().numpy(), np.exp(logs.double().numpy())
+    translations, scales = t.double().numpy(), np.exp(logs.double().numpy())
     hit = (1 - r.numpy()) >= 0.5                                             # (P, K)
     out = []
     for i, (m, (a, b)) in enumerate(zip(subset, problem.spans)):
@@ -380,6 +380,6 @@ def align_models(models: list[ModelCorrespondences], settings: AlignSettings = A
         support = hits.sum(0)
         compatibility = (np.asarray(m.compatibility, dtype=np.float64)[:, None] * hits).sum(0) / np.maximum(support, 1)
         for k in np.flatnonzero(valid[i]):
-            out.append(Candidate(used[i], Pose(t[i, k], quats[i, k], scales[i, k]), float(energy[i, k]),
+            out.append(Candidate(used[i], Pose(translations[i, k], quats[i, k], scales[i, k]), float(energy[i, k]),
                                  int(support[k]), float(compatibility[k])))
     return out
