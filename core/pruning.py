@@ -101,6 +101,15 @@ def _posed(matrices: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ matrices[:, :3, :3].transpose(0, 2, 1) + matrices[:, None, :3, 3]
 
 
+def _candidate_boxes(boxes: list[tuple[np.ndarray, np.ndarray]], poses: list[np.ndarray],
+                     models: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates' matrices (C, 4, 4) and their models' box centres and half extents (C, 3)."""
+    matrices = np.stack([np.asarray(M, dtype=np.float64) for M in poses])
+    centre = np.array([np.asarray(boxes[m][0], dtype=np.float64) for m in models]).reshape(-1, 3)
+    half = np.array([np.asarray(boxes[m][1], dtype=np.float64) for m in models]).reshape(-1, 3)
+    return matrices, centre, half
+
+
 def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarray], models: list[int],
                  fit_distance: float = 1.5) -> list[Fit]:
     """How each candidate's CAD surface points (``surfaces[models[i]]``, posed by ``poses[i]``,
@@ -162,9 +171,7 @@ def explained_shares(surface: ScanSurface, dfs: list[np.ndarray], boxes: list[tu
     shares = np.zeros(len(poses))
     if not len(poses):
         return shares
-    matrices = np.stack([np.asarray(M, dtype=np.float64) for M in poses])
-    centre = np.array([np.asarray(boxes[m][0], dtype=np.float64) for m in models]).reshape(-1, 3)
-    half = np.array([np.asarray(boxes[m][1], dtype=np.float64) for m in models]).reshape(-1, 3)
+    matrices, centre, half = _candidate_boxes(boxes, poses, models)
     near = surface.voxels_near(_posed(matrices, centre[:, None] + _BOX_CORNERS * half[:, None]))
     # Only the box's inside, a fit distance in from each face: the floor under a table, the
     # wall behind a cabinet and the desk under a screen lie on the faces, belong to no model
@@ -198,9 +205,7 @@ def front_openness(scan: ScanSDF, boxes: list[tuple[np.ndarray, np.ndarray]], po
     voxel from any surface)."""
     if not len(poses):
         return np.zeros(0)
-    matrices = np.stack([np.asarray(M, dtype=np.float64) for M in poses])
-    centre = np.array([np.asarray(boxes[m][0], dtype=np.float64) for m in models]).reshape(-1, 3)
-    half = np.array([np.asarray(boxes[m][1], dtype=np.float64) for m in models]).reshape(-1, 3)
+    matrices, centre, half = _candidate_boxes(boxes, poses, models)
     depth_scale = np.linalg.norm(matrices[:, :3, 2], axis=1)                  # CAD units -> metres along Z
     local = np.empty((len(poses),) + _FRONT_GRID.shape)
     local[..., :2] = centre[:, None, :2] + _FRONT_GRID[:, :2] * half[:, None, :2]
@@ -257,8 +262,8 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
             * np.exp(settings.front_weight * np.array([f.front_openness for f in fits])))
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
-    centres = _posed(np.stack(poses).astype(np.float64),
-                     np.array([boxes[m][0] for m in models], dtype=np.float64).reshape(-1, 1, 3))[:, 0]
+    matrices, centre, _ = _candidate_boxes(boxes, poses, models)
+    centres = _posed(matrices, centre[:, None])[:, 0]
     kept = suppress(centres, order, settings.suppression_radius, list(models),
                     [caps[m] for m in models] if caps is not None else None)
     if settings.max_objects is not None:
