@@ -85,17 +85,6 @@ def cad_surface_points(df: np.ndarray, level: float = 1.0) -> np.ndarray:
 _POINTS_PER_CHUNK = 1 << 20
 
 
-def _by_model(models: list[int], points_per_candidate) -> list[tuple[int, np.ndarray]]:
-    """(model, candidate indices) chunks, each model's candidates together."""
-    models = np.asarray(models, dtype=np.int64).reshape(-1)
-    out = []
-    for m in np.unique(models):
-        idx = np.flatnonzero(models == m)
-        step = max(1, _POINTS_PER_CHUNK // max(1, points_per_candidate(int(m))))
-        out += [(int(m), idx[i:i + step]) for i in range(0, len(idx), step)]
-    return out
-
-
 def _posed(matrices: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(C, K, 3): points (K, 3), or (C, K, 3) one set per matrix, under each 4x4 of (C, 4, 4)."""
     return points @ matrices[:, :3, :3].transpose(0, 2, 1) + matrices[:, None, :3, 3]
@@ -116,22 +105,26 @@ def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarr
     CAD -> scan) agree with the scan (the inlier share counts points within ``fit_distance``
     voxels of the scan surface)."""
     fits: list[Fit | None] = [None] * len(poses)
-    for m, chunk in _by_model(models, lambda m: len(surfaces[m])):
+    models = np.asarray(models, dtype=np.int64).reshape(-1)
+    for m in np.unique(models):
+        candidates = np.flatnonzero(models == m)
         points = np.asarray(surfaces[m], dtype=np.float64)
         if len(points) == 0:
-            for i in chunk:
+            for i in candidates:
                 fits[i] = Fit(0.0, float(scan.truncation ** 2), 0.0)
             continue
-        world = _posed(np.stack([np.asarray(poses[i], dtype=np.float64) for i in chunk]), points)
-        values, known = scan.sample(world.reshape(-1, 3))
-        values, known = values.reshape(len(chunk), -1), known.reshape(len(chunk), -1)
-        seen = known & (values > -scan.truncation)
-        misfit = np.mean(np.where(seen, values, 0.0) ** 2, axis=1)
-        inliers = np.mean(seen & (np.abs(values) < fit_distance * scan.voxel), axis=1)
-        observed = seen.mean(axis=1)
-        for c, i in enumerate(chunk):
-            fits[i] = Fit(float(observed[c]), float(misfit[c]), 1 - np.sqrt(float(misfit[c])) / scan.truncation,
-                          float(inliers[c]))
+        step = max(1, _POINTS_PER_CHUNK // len(points))
+        for chunk in (candidates[k:k + step] for k in range(0, len(candidates), step)):
+            world = _posed(np.stack([np.asarray(poses[i], dtype=np.float64) for i in chunk]), points)
+            values, known = scan.sample(world.reshape(-1, 3))
+            values, known = values.reshape(len(chunk), -1), known.reshape(len(chunk), -1)
+            seen = known & (values > -scan.truncation)
+            misfit = np.mean(np.where(seen, values, 0.0) ** 2, axis=1)
+            inliers = np.mean(seen & (np.abs(values) < fit_distance * scan.voxel), axis=1)
+            observed = seen.mean(axis=1)
+            for c, i in enumerate(chunk):
+                fits[i] = Fit(float(observed[c]), float(misfit[c]), 1 - np.sqrt(float(misfit[c])) / scan.truncation,
+                              float(inliers[c]))
     return fits
 
 

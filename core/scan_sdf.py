@@ -282,8 +282,9 @@ def _near_surface(samples: np.ndarray, grid2world: np.ndarray, shape, radius_vox
 def ball_dilation(mask: np.ndarray, radius: float) -> np.ndarray:
     """The voxels within ``radius`` (Euclidean, centre to centre) of a True voxel of a 3D mask:
     the same set as a Euclidean distance transform thresholded at ``radius``, in about an
-    eighth of its time on a room's grid (0.2 s against 1.4 to 2.2 s). The ball is built from runs along the last axis (prefix
-    sums), then discs from shifted runs, then the ball from shifted discs."""
+    eighth of its time on a room's grid (0.2 s against 1.4 to 2.2 s). The ball is built from
+    runs along the last axis (prefix sums), then discs from shifted runs, then the ball from
+    shifted discs."""
     if radius < 0:
         return np.zeros(mask.shape, dtype=bool)
     r2, reach = radius * radius, int(np.floor(radius))
