@@ -144,12 +144,12 @@ def _cad_set(args):
     if sum(chosen) != 1:
         raise ValueError("give exactly one CAD source: --cad-dir DIR, --cads FILE... or --pool N --library DIR")
     if args.cad_dir:
-        return cads_from_library(args.cad_dir)
+        return cads_from_library(args.cad_dir, up=args.cad_up)
     if args.cads:
-        return cads_from_files(args.cads)
+        return cads_from_files(args.cads, up=args.cad_up)
     if not args.library:
         raise ValueError("--pool N needs --library DIR (a ShapeNet-layout folder to draw the models from)")
-    return random_pool(args.library, args.pool, seed=args.seed)
+    return random_pool(args.library, args.pool, seed=args.seed, up=args.cad_up)
 
 
 def _stage_printer(label: str):
@@ -396,6 +396,10 @@ def _cad_set_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pool", type=int, help="a random pool of N models from --library (the unconstrained setting)")
     p.add_argument("--library", help="ShapeNet-layout library for --pool")
     p.add_argument("--seed", type=int, default=0, help="seed of the random pool (default 0)")
+    p.add_argument("--cad-up", default="y", choices=["y", "z"],
+                   help="the axis that points up in the CAD files' numbers: y (ShapeNet's, the default) or z (PLY and "
+                        "STL from CAD tools often are); models of any size are normalised as ShapeNet's are, and "
+                        "their poses are written for the files as they are")
 
 
 def _method_arguments(p: argparse.ArgumentParser, name: str) -> None:

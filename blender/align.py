@@ -6,9 +6,10 @@ worker thread under the UI, directly in background mode) through :class:`AlignJo
 only :func:`apply_result`, on the main thread again, touches the scene.
 
 A CAD model given as a Blender object is used in its own local frame: Blender's +Z up is
-turned to the ShapeNet frame's +Y up and the mesh scaled to a unit box diagonal, the frame
-the network was trained in; the placed duplicate's ``matrix_world`` is the pose composed
-with that normalisation, so it shows the object itself, at its own size units.
+turned to the ShapeNet frame's +Y up and the mesh scaled to a unit box diagonal (centred
+if need be), the frame the network was trained in, as model files in other frames are
+(``core.meshes.cad_normaliser``); the placed duplicate's ``matrix_world`` is the pose
+composed with that normalisation, so it shows the object itself, at its own size units.
 """
 from __future__ import annotations
 
@@ -22,8 +23,7 @@ import numpy as np
 from ..core.cad_df import distance_field
 from ..core.cad_sets import cads_from_files, cads_from_library, random_pool
 from ..core.datasets import SHAPENET_MESH
-from ..core.geometry import Z_UP_TO_Y_UP
-from ..core.meshes import CAD_SUFFIXES, UNITS, MeshData, cad_box, scan_size_problem
+from ..core.meshes import CAD_SUFFIXES, UNITS, MeshData, cad_box, cad_normaliser, scan_size_problem
 from ..core.pipeline import Cancelled, CadModel, PipelineSettings, align_scene
 from ..core.results import AlignmentResult
 from ..core.scan_sdf import scan_sdf_from_mesh
@@ -56,20 +56,6 @@ def mesh_data_of(obj, world: bool) -> MeshData:
     return MeshData(verts, tris.reshape(-1, 3))
 
 
-def object_normaliser(data: MeshData) -> np.ndarray:
-    """4x4 from an object's local frame (+Z up, any size) to a ShapeNet-like CAD frame
-    (+Y up, box centred, diagonal 1)."""
-    local = data.vertices
-    lo, hi = local.min(0), local.max(0)
-    diagonal = float(np.linalg.norm(hi - lo))
-    if diagonal <= 0:
-        raise ValueError("the object is a single point")
-    centre = np.eye(4)
-    centre[:3, 3] = -(lo + hi) / 2
-    scale = np.diag([1 / diagonal] * 3 + [1.0])
-    return Z_UP_TO_Y_UP @ scale @ centre
-
-
 @dataclass
 class ObjectCad:
     """A CAD model that is a Blender object: what the pipeline sees, and how to place the object."""
@@ -87,7 +73,10 @@ def cads_from_objects(objects, default_category: str) -> list[ObjectCad]:
         if obj.type != "MESH":
             continue
         data = mesh_data_of(obj, world=False)
-        N = object_normaliser(data)
+        try:
+            N = cad_normaliser(data.vertices, up="z")
+        except ValueError as e:
+            raise ValueError(f"{obj.name}: {e}") from None
         cad = MeshData(data.vertices @ N[:3, :3].T + N[:3, 3], data.faces)
         center, bbox = cad_box(cad.vertices)
         category = str(obj.get(PROP_CATEGORY, default_category) or "other")
@@ -97,17 +86,18 @@ def cads_from_objects(objects, default_category: str) -> list[ObjectCad]:
     return out
 
 
-def cads_from_folder(folder: str | Path) -> list[CadModel]:
-    """A ShapeNet-layout folder, or a flat folder of model files grouped by subfolder (= category)."""
+def cads_from_folder(folder: str | Path, up: str = "y") -> list[CadModel]:
+    """A ShapeNet-layout folder, or a flat folder of model files grouped by subfolder (= category);
+    ``up``: the axis up in the files (see ``core.pipeline.load_cad_model``)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder")
     if any(folder.glob(f"*/*/{SHAPENET_MESH.as_posix()}")):
-        return cads_from_library(folder)
+        return cads_from_library(folder, up=up)
     files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in CAD_SUFFIXES and p.is_file())
     if not files:
         raise FileNotFoundError(f"{folder}: no CAD models (.obj, .glb, .ply, ...) in it or its subfolders")
-    return cads_from_files(files)
+    return cads_from_files(files, up=up)
 
 
 def count_models(settings) -> int | str:
@@ -168,11 +158,12 @@ def gather_inputs(context) -> AlignInputs:
     elif props.cad_source == "FOLDER":
         if not props.cad_folder:
             raise ValueError("choose the folder of CAD models")
-        cads = cads_from_folder(bpy.path.abspath(props.cad_folder))
+        cads = cads_from_folder(bpy.path.abspath(props.cad_folder), props.cad_up)
     else:
         if not props.library_folder:
             raise ValueError("choose the library folder to draw the random pool from")
-        cads = random_pool(bpy.path.abspath(props.library_folder), props.pool_size, seed=props.pool_seed)
+        cads = random_pool(bpy.path.abspath(props.library_folder), props.pool_size, seed=props.pool_seed,
+                           up=props.cad_up)
     scan = mesh_data_of(scan_obj, world=True)
     problem = scan_size_problem(scan.vertices)  # a scan in mm would be voxelised at 1000 times its size
     if problem is not None:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 
 def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
-    from ..core.meshes import UNITS, UP_AXES
+    from ..core.meshes import CAD_UP_AXES, UNITS, UP_AXES
 
     p = argparse.ArgumentParser(
         prog=prog,
@@ -28,6 +28,8 @@ def build_parser(prog: str = "batch.py") -> argparse.ArgumentParser:
     p.add_argument("--scans", help="conversion: a folder of scan meshes (.ply/.obj/.glb, searched recursively); "
                                    "with --data: the ScanNet-layout scans folder (default DATA/scans)")
     p.add_argument("--cad-dir", help="conversion: the CAD models (ShapeNet layout, or files grouped by subfolder)")
+    p.add_argument("--cad-up", default="y", choices=CAD_UP_AXES,
+                   help="conversion: the axis that points up in the CAD files' numbers (default y, ShapeNet's)")
     p.add_argument("--out", help="conversion: output folder")
     p.add_argument("--weights", help="conversion: network weights (default: the shipped ones)")
     p.add_argument("--units", default="m", choices=list(UNITS),
@@ -130,7 +132,7 @@ def convert_folder(args) -> int:
     scans = scan_files(args.scans)
     if not scans:
         raise FileNotFoundError(f"{args.scans}: no scan meshes (.ply, .obj, .glb) in it")
-    cads = cads_from_folder(args.cad_dir)
+    cads = cads_from_folder(args.cad_dir, args.cad_up)
     predictor = Predictor(weights=args.weights)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

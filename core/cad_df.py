@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import transform_points
 from .meshes import MeshData, load_cad_mesh
 from .voxels import VoxelGrid, read_voxel_grid, write_voxel_grid
 
@@ -52,13 +53,23 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("SCAN2CAD_CACHE", Path.home() / ".cache" / "scan2cad")) / "cad_df"
 
 
-def cached_distance_field(path: str | Path, cache_dir: str | Path | None = None) -> np.ndarray:
-    """The DF of a CAD mesh file, computed once per file content and kept as a release ``.df``."""
+def cached_distance_field(path: str | Path, cache_dir: str | Path | None = None,
+                          to_cad: np.ndarray | None = None) -> np.ndarray:
+    """The DF of a CAD mesh file, computed once per file content and kept as a release ``.df``.
+
+    ``to_cad``: the 4x4 that takes the file's frame to the CAD frame (``meshes.cad_normaliser``),
+    applied first; None for a file in that frame already. It is part of the cache key."""
     path = Path(path)
-    digest = hashlib.sha256(_CACHE_VERSION.encode() + path.read_bytes()).hexdigest()
+    key = _CACHE_VERSION.encode() + path.read_bytes()
+    if to_cad is not None:
+        key += np.asarray(to_cad, dtype=np.float64).tobytes()
+    digest = hashlib.sha256(key).hexdigest()
     cached = Path(cache_dir or default_cache_dir()) / digest[:2] / f"{digest}.df"
     if cached.is_file():
         return read_voxel_grid(cached).data
-    df = distance_field(load_cad_mesh(path))
+    mesh = load_cad_mesh(path)
+    if to_cad is not None:
+        mesh = MeshData(transform_points(to_cad, mesh.vertices), mesh.faces)
+    df = distance_field(mesh)
     write_voxel_grid(cached, VoxelGrid(df, DF_VOXEL, DF_GRID2WORLD))
     return df

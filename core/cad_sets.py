@@ -38,18 +38,19 @@ def name_of(path: str | Path) -> tuple[str, str]:
 
 
 def _load(items: list[tuple[Path, str, str]], symmetries: dict[str, str], counts: dict[str, int] | None,
-          cache_dir) -> list[CadModel]:
+          cache_dir, up: str) -> list[CadModel]:
     models = []
     for path, catid, id_cad in items:
         key = f"{catid}_{id_cad}"
         models.append(load_cad_model(path, catid, id_cad, symmetries.get(key, SYM_NONE),
-                                     counts.get(key) if counts else None, cache_dir))
+                                     counts.get(key) if counts else None, cache_dir, up))
     return models
 
 
 def cads_from_library(root: str | Path, keys: list[str] | None = None, counts: dict[str, int] | None = None,
-                      symmetries: dict[str, str] | None = None, cache_dir=None) -> list[CadModel]:
-    """Every model of a ShapeNet-layout folder, or those of ``keys`` (``<catid>_<id_cad>``)."""
+                      symmetries: dict[str, str] | None = None, cache_dir=None, up: str = "y") -> list[CadModel]:
+    """Every model of a ShapeNet-layout folder, or those of ``keys`` (``<catid>_<id_cad>``).
+    ``up``: the axis up in the model files (see :func:`pipeline.load_cad_model`)."""
     library = ShapeNetLibrary(root)
     syms = {**library_symmetries(root), **(symmetries or {})}
     if keys is None:
@@ -58,10 +59,11 @@ def cads_from_library(root: str | Path, keys: list[str] | None = None, counts: d
             raise FileNotFoundError(f"{root}: no CAD models in ShapeNet layout (<catid>/<id>/{SHAPENET_MESH.as_posix()})")
     else:
         entries = [library.get(*key.split("_", 1)) for key in keys]
-    return _load([(e.path, e.catid, e.id_cad) for e in entries], syms, counts, cache_dir)
+    return _load([(e.path, e.catid, e.id_cad) for e in entries], syms, counts, cache_dir, up)
 
 
-def cads_from_files(paths: list[str | Path], symmetries: dict[str, str] | None = None, cache_dir=None) -> list[CadModel]:
+def cads_from_files(paths: list[str | Path], symmetries: dict[str, str] | None = None, cache_dir=None,
+                    up: str = "y") -> list[CadModel]:
     """Models chosen by hand, each named by :func:`name_of`."""
     items = []
     for p in paths:
@@ -71,11 +73,11 @@ def cads_from_files(paths: list[str | Path], symmetries: dict[str, str] | None =
         if p.suffix.lower() not in CAD_SUFFIXES:
             raise ValueError(f"{p}: not a CAD mesh (use one of {', '.join(CAD_SUFFIXES)})")
         items.append((p, *name_of(p)))
-    return _load(items, symmetries or {}, None, cache_dir)
+    return _load(items, symmetries or {}, None, cache_dir, up)
 
 
 def random_pool(root: str | Path, n: int, seed: int = 0, symmetries: dict[str, str] | None = None,
-                cache_dir=None) -> list[CadModel]:
+                cache_dir=None, up: str = "y") -> list[CadModel]:
     """``n`` models drawn without replacement from a ShapeNet-layout library, seeded."""
     library = ShapeNetLibrary(root)
     entries = library.entries()
@@ -85,4 +87,4 @@ def random_pool(root: str | Path, n: int, seed: int = 0, symmetries: dict[str, s
         raise ValueError(f"a pool of {n} models was asked for, but the library {root} holds only {len(entries)}")
     pick = np.random.default_rng(seed).choice(len(entries), size=n, replace=False)
     syms = {**library_symmetries(root), **(symmetries or {})}
-    return _load([(entries[i].path, entries[i].catid, entries[i].id_cad) for i in sorted(pick)], syms, None, cache_dir)
+    return _load([(entries[i].path, entries[i].catid, entries[i].id_cad) for i in sorted(pick)], syms, None, cache_dir, up)

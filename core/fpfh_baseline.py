@@ -34,9 +34,9 @@ import numpy as np
 from .categories import benchmark_class
 from .geometry import Pose, matrix_to_quat
 from .keypoints import HarrisSettings, harris_keypoints
-from .meshes import load_cad_mesh
+from .meshes import MeshData
 from .pipeline import CadModel, StageClock, prepare_scan
-from .results import Alignment, AlignmentResult
+from .results import AlignmentResult
 from .scan_sdf import ScanSDF
 
 STAGES = ("voxelize", "keypoints", "descriptors", "registration")
@@ -140,11 +140,10 @@ class CadCloud:
     bottom: float           # lowest z of the stood-up model
 
 
-def cad_cloud(path: str, center: np.ndarray, scale: np.ndarray, settings: FpfhSettings) -> CadCloud:
+def cad_cloud(mesh: MeshData, center: np.ndarray, scale: np.ndarray, settings: FpfhSettings) -> CadCloud:
     import trimesh
     from scipy.spatial import cKDTree
 
-    mesh = load_cad_mesh(path)
     local = (mesh.vertices * scale) @ Y_UP_TO_Z_UP.T
     tm = trimesh.Trimesh(local, mesh.faces, process=False)
     count = int(np.clip(tm.area / (settings.voxel / 3) ** 2, 5_000, 60_000))
@@ -295,7 +294,7 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
     scan_desc = fpfh_at(points, normals, scan_kp, settings.feature_radius)
     clouds, model_pairs = [], []
     for cad in cads:
-        cloud = cad_cloud(cad.path, cad.center, _scale_of(cad.catid, settings.class_scales), settings)
+        cloud = cad_cloud(cad.mesh(), cad.center, _scale_of(cad.catid, settings.class_scales), settings)
         desc = fpfh_at(cloud.points, cloud.normals, cloud.keypoints, settings.feature_radius)
         clouds.append(cloud)
         model_pairs.append(correspondences(scan_desc, scan_kp[:, 2] - floor, desc, cloud.keypoints[:, 2] - cloud.bottom,
@@ -331,7 +330,7 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
         placed_count[m] += 1
         scores = {"support": float(len(reg.inliers)), "confidence": len(reg.inliers) / max(len(cloud.keypoints), 1),
                   "correspondences": float(len(model_pairs[m]))}
-        alignments.append(Alignment(cad.catid, cad.id_cad, pose, cad.center, cad.bbox, cad.sym, scores, cad.path))
+        alignments.append(cad.alignment(pose, scores))
         # Only models whose pairs touched the keypoints just marked off must be matched again.
         for k in list(cache):
             if k == m or (len(model_pairs[k]) and newly[model_pairs[k][:, 0]].any()):

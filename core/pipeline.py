@@ -23,9 +23,9 @@ import numpy as np
 
 from .alignment import AlignSettings, ModelCorrespondences, align_models
 from .cad_df import cached_distance_field
-from .geometry import SYM_NONE
+from .geometry import SYM_NONE, Pose, affine_inverse, transform_points
 from .keypoints import HarrisSettings, harris_keypoints
-from .meshes import cad_box, load_cad_mesh
+from .meshes import MeshData, cad_box, cad_normaliser, load_cad_mesh
 from .pruning import PruneSettings, cad_surface_points, prune
 from .refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from .results import Alignment, AlignmentResult
@@ -45,30 +45,62 @@ class Cancelled(Exception):
 
 @dataclass
 class CadModel:
-    """One CAD model to place: its identity, its 32^3 distance field and its box."""
+    """One CAD model to place: its identity, its 32^3 distance field and its box, in the CAD
+    frame (ShapeNet's model_normalized frame; a file in another is mapped by ``to_cad``)."""
 
     catid: str
     id_cad: str
     df: np.ndarray                  # (32, 32, 32) voxel units
-    center: np.ndarray              # AABB centre of the raw vertices
+    center: np.ndarray              # AABB centre of the CAD-frame vertices
     bbox: np.ndarray                # AABB half extents
     sym: str = SYM_NONE
     path: str = ""
     max_count: int | None = None    # at most this many placements (e.g. the scan's cad_appearances)
+    to_cad: np.ndarray | None = None  # 4x4 from the file's own frame to the CAD frame; None: the same
 
     @property
     def key(self) -> str:
         return f"{self.catid}_{self.id_cad}"
 
+    def mesh(self) -> MeshData:
+        """The model's mesh in the CAD frame."""
+        mesh = load_cad_mesh(self.path)
+        if self.to_cad is not None:
+            mesh.vertices = transform_points(self.to_cad, mesh.vertices)
+        return mesh
+
+    def alignment(self, pose: Pose, scores: dict[str, float]) -> Alignment:
+        """A placement (``pose``: CAD frame -> scan) as an :class:`Alignment` of the file's own
+        frame, the one its mesh file is read in (by the glTF writer, Blender, the benchmark CSV).
+        The symmetry tag keeps its meaning: turns about the CAD frame's up axis."""
+        if self.to_cad is None:
+            return Alignment(self.catid, self.id_cad, pose, self.center, self.bbox, self.sym, scores, self.path)
+        back = affine_inverse(self.to_cad)
+        # to_cad turns by a quarter at most, so the CAD box maps to the file's axis-aligned box.
+        center = transform_points(back, self.center[None])[0]
+        bbox = np.abs(back[:3, :3]) @ self.bbox
+        return Alignment(self.catid, self.id_cad, Pose.from_matrix(pose.matrix() @ self.to_cad), center, bbox,
+                         self.sym, scores, self.path)
+
 
 def load_cad_model(path: str | Path, catid: str, id_cad: str, sym: str = SYM_NONE, max_count: int | None = None,
-                   cache_dir: str | Path | None = None) -> CadModel:
-    """A CAD model from its mesh file; its distance field is computed once and cached by content."""
+                   cache_dir: str | Path | None = None, up: str = "y") -> CadModel:
+    """A CAD model from its mesh file; its distance field is computed once and cached by content.
+
+    ``up``: the axis up in the file ("y": ShapeNet's; "z"). A file not in ShapeNet's
+    normalised frame (another size, another up axis) is mapped into it
+    (:func:`meshes.cad_normaliser`), and its placements come back in the file's own frame."""
     mesh = load_cad_mesh(path)
-    center, bbox = cad_box(mesh.vertices)
+    try:
+        to_cad = cad_normaliser(mesh.vertices, up)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    vertices = mesh.vertices if to_cad is None else transform_points(to_cad, mesh.vertices)
+    center, bbox = cad_box(vertices)
     if not np.all(bbox > 0):
         raise ValueError(f"{path}: the model is flat or a point (box half extents {bbox.round(4).tolist()})")
-    return CadModel(catid, id_cad, cached_distance_field(path, cache_dir), center, bbox, sym, str(path), max_count)
+    return CadModel(catid, id_cad, cached_distance_field(path, cache_dir, to_cad), center, bbox, sym, str(path),
+                    max_count, to_cad)
 
 
 @dataclass
@@ -173,7 +205,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
                   "explained_share": fit.explained_share, "front_openness": fit.front_openness,
                   "compatibility": c.compatibility, "energy": c.energy,
                   "support": float(c.support)}
-        alignments.append(Alignment(cad.catid, cad.id_cad, poses[i], cad.center, cad.bbox, cad.sym, scores, cad.path))
+        alignments.append(cad.alignment(poses[i], scores))
     done("pruning")
 
     info = {"seconds": seconds, "keypoints": int(len(keypoints)), "pairs_kept": int(len(pairs)),

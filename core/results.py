@@ -14,7 +14,7 @@ later step needs::
     {"format": "scan2cad.alignments", "version": 1, "id_scan": str, "scan_path": str,
      "info": {...free-form: settings, timings...},
      "alignments": [{"catid_cad": str, "id_cad": str, "category": str, "sym": "__SYM_*",
-                     "pose": {"translation": [3], "rotation": [wxyz], "scale": [3]},   # raw CAD -> scan
+                     "pose": {"translation": [3], "rotation": [wxyz], "scale": [3]},   # CAD file as stored -> scan
                      "matrix": [[4x4]],           # the same pose, for convenience
                      "center": [3], "bbox": [3],  # AABB centre / half extents of the raw CAD
                      "cad_path": str, "scores": {"confidence": f, "compatibility": f,

@@ -44,6 +44,11 @@ class Scan2CADSettings(bpy.types.PropertyGroup):
                                              description="ShapeNet-layout library to draw the random pool from")
     pool_size: bpy.props.IntProperty(name="Models", default=100, min=1, description="Models in the random pool")
     pool_seed: bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random pool")
+    cad_up: bpy.props.EnumProperty(
+        name="Up", default="y",
+        description="The axis that points up in the model files (any size is fine: models are normalised as ShapeNet's)",
+        items=[("y", "+Y Up", "ShapeNet's convention, and OBJ and glTF files' usual one"),
+               ("z", "+Z Up", "PLY and STL files from CAD tools often are")])
     # Align CADs: settings (the pipeline's defaults).
     max_keypoints: bpy.props.IntProperty(name="Keypoints", default=400, min=10, max=5000,
                                          description="Most Harris keypoints detected on the scan")
@@ -109,11 +114,13 @@ class SCAN2CAD_PT_main(bpy.types.Panel):
             box.prop(settings, "default_category")
         elif settings.cad_source == "FOLDER":
             box.prop(settings, "cad_folder")
+            box.prop(settings, "cad_up")
         else:
             box.prop(settings, "library_folder")
             row = box.row()
             row.prop(settings, "pool_size")
             row.prop(settings, "pool_seed")
+            box.prop(settings, "cad_up")
         count = count_models(settings)
         box.label(text=f"{count} models" if isinstance(count, int) else str(count), icon="INFO")
 

@@ -11,11 +11,12 @@ from conftest import DEMO
 from scan2cad.bench.oracle import OraclePredictor
 from scan2cad.core.alignment import (UPRIGHT, AlignSettings, ModelCorrespondences, _yaw, align_models, heatmap_peaks,
                                     two_point_starts)
-from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid
+from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid, distance_field
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
-from scan2cad.core.geometry import Pose, matrix_to_quat, quat_angle_deg
+from scan2cad.core.meshes import MeshData, load_cad_mesh
+from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
                                   front_openness, prune)
@@ -409,6 +410,70 @@ def test_cad_sets_from_a_library_files_and_pools(tmp_path):
     assert (model.catid, model.id_cad) == ("chairs", "my_chair") and np.array_equal(model.df, every[0].df)
     with pytest.raises(FileNotFoundError, match="nope.obj"):
         cads_from_files([tmp_path / "nope.obj"])
+
+
+def _write_obj(path, vertices, faces):
+    import trimesh
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(vertices, faces, process=False).export(path)
+    return path
+
+
+def test_cad_files_of_any_size_and_up_axis_are_mapped_into_the_shapenet_frame(tmp_path):
+    chair = next(e for e in Dataset(DEMO).library().entries() if e.catid == "03001627")
+    original = load_cad_model(chair.path, chair.catid, chair.id_cad, cache_dir=tmp_path / "cache")
+    assert original.to_cad is None  # a ShapeNet-frame file is used as it is
+    raw = load_cad_mesh(chair.path)
+    # Millimetres, +Z up: turned and scaled back exactly, the modeller's origin kept.
+    mm = _write_obj(tmp_path / "mm" / "chair.obj", raw.vertices @ Z_UP_TO_Y_UP[:3, :3] * 1000, raw.faces)
+    model = load_cad_model(mm, "03001627", "mm", up="z", cache_dir=tmp_path / "cache")
+    assert np.allclose(model.df, original.df, atol=1e-3)
+    assert np.allclose(model.center, original.center, atol=1e-6) and np.allclose(model.bbox, original.bbox, atol=1e-6)
+    # Metres with the origin at a corner of the box: the box would stick out of the
+    # distance field's, so the model is centred as well as scaled.
+    lo, hi = raw.vertices.min(0), raw.vertices.max(0)
+    corner = _write_obj(tmp_path / "m" / "chair.obj", (raw.vertices - lo) * 0.9, raw.faces)
+    model = load_cad_model(corner, "03001627", "corner", cache_dir=tmp_path / "cache")
+    centred = distance_field(MeshData(raw.vertices - (lo + hi) / 2, raw.faces))
+    assert np.allclose(model.df, centred, atol=1e-3) and np.allclose(model.center, 0, atol=1e-9)
+    # A placement comes back in the file's own frame: the file's vertices land where the
+    # CAD-frame vertices do, and the box is the file's.
+    pose = Pose(np.array([1.0, 2.0, 0.5]), matrix_to_quat(UPRIGHT @ Pose([0, 0, 0], [np.cos(0.3), 0, np.sin(0.3), 0],
+                                                                          [1, 1, 1]).R), np.array([1.2, 0.9, 1.1]))
+    placed = model.alignment(pose, {"confidence": 0.5})
+    in_file = load_cad_mesh(corner).vertices
+    assert np.allclose(placed.pose.apply(in_file), pose.apply(model.mesh().vertices), atol=1e-9)
+    assert np.allclose(placed.center, (hi - lo) * 0.45, atol=1e-6)
+    assert np.allclose(placed.bbox, (hi - lo) * 0.45, atol=1e-6)
+    assert np.allclose(placed.pose.apply(placed.center), pose.apply(model.center), atol=1e-9)
+    with pytest.raises(ValueError, match="up axis 'x'"):
+        load_cad_model(corner, "03001627", "corner", up="x")
+    # The command line's --cad-up reaches the models.
+    from scan2cad.cli import _cad_set, build_parser
+
+    args = build_parser().parse_args(["align", "--scan", "s.ply", "--out", "o.json", "--cads", str(mm), "--cad-up", "z"])
+    (model,) = _cad_set(args)
+    assert np.allclose(model.df, original.df, atol=1e-3)
+
+
+def test_pipeline_places_cad_files_in_millimetres_and_z_up_where_it_places_their_originals(demo_scan, tmp_path):
+    data = Dataset(DEMO)
+    cads = _scene_cads(data)
+    oracle = OraclePredictor(data.annotation(SCAN_ID), [c.key for c in cads])
+    variants = []
+    for i, c in enumerate(cads):
+        raw = load_cad_mesh(c.path)
+        up = "z" if i % 2 else "y"
+        turned = raw.vertices @ Z_UP_TO_Y_UP[:3, :3] if up == "z" else raw.vertices
+        path = _write_obj(tmp_path / c.key / "model.obj", turned * 1000, raw.faces)
+        variants.append(load_cad_model(path, c.catid, c.id_cad, c.sym, c.max_count, tmp_path / "cache", up=up))
+    expected = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID).alignments
+    got = align_scene(demo_scan, variants, oracle, id_scan=SCAN_ID).alignments
+    assert expected and [a.key for a in got] == [a.key for a in expected]
+    for a, b in zip(got, expected):
+        assert np.allclose(a.pose.apply(load_cad_mesh(a.cad_path).vertices),
+                           b.pose.apply(load_cad_mesh(b.cad_path).vertices), atol=1e-4)
 
 
 def test_align_cli_says_what_is_wrong(tmp_path):

@@ -10,9 +10,9 @@ from scan2cad.bench.oracle import OraclePredictor
 from scan2cad.blender import align, scene
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.alignment import UPRIGHT
-from scan2cad.core.geometry import Pose, matrix_to_quat
-from scan2cad.core.meshes import load_scan_mesh
-from scan2cad.core.pipeline import Cancelled, align_scene
+from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat
+from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh
+from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.results import Alignment, AlignmentResult, read_result_json
 from scan2cad.core.scan_sdf import scan_sdf_from_mesh
 from scan2cad.model.inference import Predictor
@@ -108,6 +108,29 @@ def test_errors_and_cancel_leave_the_scene_unchanged(demo_scene, tmp_path):
     with pytest.raises(Cancelled):
         job.run()
     assert names() == before
+
+
+def test_a_folder_of_z_up_millimetre_models_is_placed_as_their_shapenet_originals(demo_scene, tmp_path):
+    import trimesh
+
+    data = Dataset(DEMO)
+    chair = next(m for m in data.annotation(SCAN_ID).models if m.catid == "03001627")
+    original = data.library().get(chair.catid, chair.id_cad).path
+    raw = load_cad_mesh(original)
+    (tmp_path / "chairs").mkdir()
+    trimesh.Trimesh(raw.vertices @ Z_UP_TO_Y_UP[:3, :3] * 1000, raw.faces, process=False).export(tmp_path / "chairs" / "c.obj")
+    props = bpy.context.scene.scan2cad
+    props.cad_folder = str(tmp_path)
+    props.cad_up = "z"
+    inputs = align.gather_inputs(bpy.context)
+    (cad,) = inputs.cads
+    assert cad.catid == "chairs" and np.allclose(cad.df, load_cad_model(original, chair.catid, chair.id_cad).df, atol=1e-3)
+    # Placed at the chair's annotated pose (of the CAD frame), the file's mesh lands where the
+    # ShapeNet original does.
+    pose = Pose.from_matrix(data.annotation(SCAN_ID).cad_to_scan(chair))
+    align.apply_result(bpy.context, inputs, AlignmentResult(SCAN_ID, [cad.alignment(pose, {"confidence": 0.9})]))
+    (obj,) = bpy.data.collections[align.RESULT_COLLECTION].objects
+    assert np.allclose(align.mesh_data_of(obj, world=True).vertices, pose.apply(raw.vertices), atol=1e-4)
 
 
 def test_collection_objects_as_cad_models(demo_scene):
