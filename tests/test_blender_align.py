@@ -150,11 +150,11 @@ def test_collection_objects_as_cad_models(demo_scene):
     inputs = align.gather_inputs(bpy.context)
     (model,) = inputs.cads
     assert model.catid == chair.catid and np.all(model.bbox <= 0.5)  # normalised into the unit box
-    # Normalised: +Z up turned to +Y up, centred, unit diagonal.
+    # Normalised: +Z up turned to +Y up, unit diagonal, inside the distance field's box.
     N = inputs.object_cads[model.key].normaliser
     local = np.array([v.co for v in mesh.vertices])
     cad = local @ N[:3, :3].T + N[:3, 3]
-    assert np.allclose((cad.max(0) + cad.min(0)) / 2, 0, atol=1e-6)
+    assert np.abs(cad).max() <= 0.5 + 1 / 30
     assert np.linalg.norm(cad.max(0) - cad.min(0)) == pytest.approx(1.0)
     assert np.corrcoef(cad[:, 1], local[:, 2])[0, 1] > 1 - 1e-9  # Blender's up is the CAD frame's up
     # A result for that model is placed as a duplicate linked to the object's own mesh, at pose @ N.
