@@ -87,4 +87,5 @@ def random_pool(root: str | Path, n: int, seed: int = 0, symmetries: dict[str, s
         raise ValueError(f"a pool of {n} models was asked for, but the library {root} holds only {len(entries)}")
     pick = np.random.default_rng(seed).choice(len(entries), size=n, replace=False)
     syms = {**library_symmetries(root), **(symmetries or {})}
-    return _load([(entries[i].path, entries[i].catid, entries[i].id_cad) for i in sorted(pick)], syms, None, cache_dir, up)
+    picked = [(entries[i].path, entries[i].catid, entries[i].id_cad) for i in sorted(pick)]
+    return _load(picked, syms, None, cache_dir, up)

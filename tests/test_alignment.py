@@ -15,8 +15,8 @@ from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid, distance_field
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
-from scan2cad.core.meshes import MeshData, load_cad_mesh
 from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg
+from scan2cad.core.meshes import MeshData, load_cad_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
                                   front_openness, prune)
