@@ -23,6 +23,7 @@ import numpy as np
 from ..core.cad_df import distance_field
 from ..core.cad_sets import cads_from_files, cads_from_library, random_pool
 from ..core.datasets import SHAPENET_MESH
+from ..core.geometry import transform_points
 from ..core.meshes import CAD_SUFFIXES, UNITS, MeshData, cad_box, cad_normaliser, scan_size_problem
 from ..core.pipeline import Cancelled, CadModel, PipelineSettings, align_scene
 from ..core.results import AlignmentResult
@@ -77,7 +78,7 @@ def cads_from_objects(objects, default_category: str) -> list[ObjectCad]:
             N = cad_normaliser(data.vertices, up="z")
         except ValueError as e:
             raise ValueError(f"{obj.name}: {e}") from None
-        cad = MeshData(data.vertices @ N[:3, :3].T + N[:3, 3], data.faces)
+        cad = MeshData(transform_points(N, data.vertices), data.faces)
         center, bbox = cad_box(cad.vertices)
         category = str(obj.get(PROP_CATEGORY, default_category) or "other")
         out.append(ObjectCad(CadModel(category, obj.name, distance_field(cad), center, bbox), obj.name, N))

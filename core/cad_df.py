@@ -54,11 +54,12 @@ def default_cache_dir() -> Path:
 
 
 def cached_distance_field(path: str | Path, cache_dir: str | Path | None = None,
-                          to_cad: np.ndarray | None = None) -> np.ndarray:
+                          to_cad: np.ndarray | None = None, cad_mesh: MeshData | None = None) -> np.ndarray:
     """The DF of a CAD mesh file, computed once per file content and kept as a release ``.df``.
 
     ``to_cad``: the 4x4 that takes the file's frame to the CAD frame (``meshes.cad_normaliser``),
-    applied first; None for a file in that frame already. It is part of the cache key."""
+    applied first; None for a file in that frame already. It is part of the cache key.
+    ``cad_mesh``: the file's mesh already read and in the CAD frame, so a miss does not read it again."""
     path = Path(path)
     key = _CACHE_VERSION.encode() + path.read_bytes()
     if to_cad is not None:
@@ -67,9 +68,10 @@ def cached_distance_field(path: str | Path, cache_dir: str | Path | None = None,
     cached = Path(cache_dir or default_cache_dir()) / digest[:2] / f"{digest}.df"
     if cached.is_file():
         return read_voxel_grid(cached).data
-    mesh = load_cad_mesh(path)
-    if to_cad is not None:
-        mesh = MeshData(transform_points(to_cad, mesh.vertices), mesh.faces)
-    df = distance_field(mesh)
+    if cad_mesh is None:
+        cad_mesh = load_cad_mesh(path)
+        if to_cad is not None:
+            cad_mesh = MeshData(transform_points(to_cad, cad_mesh.vertices), cad_mesh.faces)
+    df = distance_field(cad_mesh)
     write_voxel_grid(cached, VoxelGrid(df, DF_VOXEL, DF_GRID2WORLD))
     return df

@@ -95,12 +95,13 @@ def load_cad_model(path: str | Path, catid: str, id_cad: str, sym: str = SYM_NON
         to_cad = cad_normaliser(mesh.vertices, up)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
-    vertices = mesh.vertices if to_cad is None else transform_points(to_cad, mesh.vertices)
-    center, bbox = cad_box(vertices)
+    if to_cad is not None:
+        mesh.vertices = transform_points(to_cad, mesh.vertices)
+    center, bbox = cad_box(mesh.vertices)
     if not np.all(bbox > 0):
         raise ValueError(f"{path}: the model is flat or a point (box half extents {bbox.round(4).tolist()})")
-    return CadModel(catid, id_cad, cached_distance_field(path, cache_dir, to_cad), center, bbox, sym, str(path),
-                    max_count, to_cad)
+    df = cached_distance_field(path, cache_dir, to_cad, cad_mesh=mesh)
+    return CadModel(catid, id_cad, df, center, bbox, sym, str(path), max_count, to_cad)
 
 
 @dataclass

@@ -118,7 +118,8 @@ def test_a_folder_of_z_up_millimetre_models_is_placed_as_their_shapenet_original
     original = data.library().get(chair.catid, chair.id_cad).path
     raw = load_cad_mesh(original)
     (tmp_path / "chairs").mkdir()
-    trimesh.Trimesh(raw.vertices @ Z_UP_TO_Y_UP[:3, :3] * 1000, raw.faces, process=False).export(tmp_path / "chairs" / "c.obj")
+    z_up_mm = raw.vertices @ Z_UP_TO_Y_UP[:3, :3] * 1000
+    trimesh.Trimesh(z_up_mm, raw.faces, process=False).export(tmp_path / "chairs" / "c.obj")
     props = bpy.context.scene.scan2cad
     props.cad_folder = str(tmp_path)
     props.cad_up = "z"
