@@ -9,6 +9,8 @@ grid by its inverse, lands where its heatmap is high:
 with trilinear heatmap look-ups. E is minimised by Levenberg-Marquardt over an incremental
 9-vector (rotation in so(3) through the exponential map, translation, log scale) on a
 3-level heatmap pyramid, coarse to fine (coarse levels have gradients far from the peaks).
+The increments turn and scale the model about the centre of its box, so where the file
+leaves its origin does not change the result.
 Restarts begin at each kept scan point (the CAD origin placed so that p_j lands on its
 heatmap's peak, or on each of its few highest peaks) at a few headings, and at the poses
 that two correspondences fix together and most of the model's pairs agree with, all with
@@ -72,6 +74,7 @@ class ModelCorrespondences:
     heatmaps: np.ndarray        # (N, 32, 32, 32) over the CAD grid
     scales: np.ndarray          # (N, 3) predicted per-axis scale
     compatibility: np.ndarray   # (N,) compatibility of each pair
+    centre: np.ndarray | None = None  # (3,) CAD box centre, which the solver turns and scales the model about
 
 
 @dataclass
@@ -153,6 +156,18 @@ class _Problem:
         self.points = torch.from_numpy(np.concatenate([m.points for m in models]).astype(np.float32))
         heat = torch.from_numpy(np.concatenate([m.heatmaps for m in models]).astype(np.float32, copy=False))
         self.pyramid = heatmap_pyramid(heat, settings.levels)
+        self.centres = torch.from_numpy(np.stack([np.zeros(3) if m.centre is None else np.asarray(m.centre, float)
+                                                  for m in models]).astype(np.float32))   # (M, 3)
+
+    def about_centres(self, R, t, logs, sign: float):
+        """Translations of the poses taken to (sign +1) or from (-1) the solver's parameters.
+
+        The solver's pose maps the CAD model's box centre c to t' = t + R (s * c), so its
+        increments turn and scale the model about its own middle. About the file's origin
+        (which may lie at the model's foot, or far away) a small turn swings the whole model
+        through the heatmaps, and the solution would depend on where the modeller left the
+        origin."""
+        return t + sign * torch.einsum("mkij,mkj->mki", R, torch.exp(logs) * self.centres[:, None])
 
     def per_restart(self, values: torch.Tensor) -> torch.Tensor:
         """Sum (P, K, ...) over the pairs of each model: (M, K, ...)."""
@@ -165,7 +180,8 @@ class _Problem:
         pm = self.pair_model
         Rp, inv_s = R[pm], torch.exp(-logs)[pm]
         q = self.points[:, None] - t[pm]                                     # (P, K, 3)
-        x = torch.einsum("pkji,pkj->pki", Rp, q) * inv_s                     # s^-1 R^T (p - t), CAD frame
+        local = torch.einsum("pkji,pkj->pki", Rp, q) * inv_s                 # s^-1 R^T (p - t'), about the centre
+        x = local + self.centres[pm][:, None]                                # CAD frame
         to_grid = 1.0 / (DF_VOXEL * 2 ** level)
         origin = torch.from_numpy(DF_GRID2WORLD[:3, 3]).float()
         shift = (2 ** level - 1) / 2 / 2 ** level                          # centre of a pooled voxel
@@ -175,8 +191,8 @@ class _Problem:
             return r, None
         dv = -grad * to_grid                                                 # d r / d x, (P, K, 3)
         u = torch.einsum("pkji,pki->pkj", Rp, dv * inv_s)                  # d r / d q = dv s^-1 R^T
-        # x = s^-1 R^T (q - w x q) after a turn w about the CAD origin: d r / d w = u [q]x = u x q.
-        J = torch.cat([torch.linalg.cross(u, q), -u, -dv * x], dim=-1)
+        # x = s^-1 R^T (q - w x q) + c after a turn w about the centre: d r / d w = u [q]x = u x q.
+        J = torch.cat([torch.linalg.cross(u, q), -u, -dv * local], dim=-1)
         if self.settings.upright:
             J[..., 0:2] = 0                                                  # no tilt: yaw about scan +Z only
         return r, J
@@ -369,7 +385,8 @@ def align_models(models: list[ModelCorrespondences], settings: AlignSettings = A
     with torch.no_grad():
         problem = _Problem(subset, settings)
         R, t, logs, valid = _starts(subset, settings)
-        R, t, logs, r = problem.solve(R, t, logs)
+        R, t, logs, r = problem.solve(R, problem.about_centres(R, t, logs, 1.0), logs)
+        t = problem.about_centres(R, t, logs, -1.0)
     energy = problem.per_restart(r ** 2).numpy()
     quats = matrix_to_quat(R.double().numpy())                               # (M, K, 4), all at once
     translations, scales = t.double().numpy(), np.exp(logs.double().numpy())

@@ -177,7 +177,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
         sel = np.flatnonzero(pairs[:, 1] == m)
         kp = pairs[sel, 0]
         per_model.append(ModelCorrespondences(keypoints[kp], np.asarray(pred.heatmaps)[sel], np.asarray(pred.scales)[sel],
-                                              np.asarray(pred.compatibility)[kp, m]))
+                                              np.asarray(pred.compatibility)[kp, m], cads[m].center))
     done("correspondences")
 
     candidates = align_models(per_model, settings.align)

@@ -90,7 +90,12 @@ class _ScanVolume:
 
 def _solve(vol: _ScanVolume, X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, logs: torch.Tensor,
            settings: RefineSettings):
-    """LM over (yaw, t, log s) of N candidates with CAD points X (N, K, 3)."""
+    """LM over (yaw, t, log s) of N candidates with CAD points X (N, K, 3), each turned and
+    scaled about the centre of its points' box, not the file's origin (see the heatmap
+    solver's ``about_centres``): then the result does not depend on where the origin lies."""
+    centre = (X.amin(1) + X.amax(1)) / 2                                          # (N, 3)
+    X = X - centre[:, None]
+    t = t + torch.einsum("nij,nj->ni", R, torch.exp(logs) * centre)
     logs0 = logs.clone()
     up = torch.tensor([0.0, 0.0, 1.0])
 
@@ -129,7 +134,7 @@ def _solve(vol: _ScanVolume, X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, 
         n = torch.where(better, n_new, n)
         cost = torch.where(better, cost_new, cost)
         mu = torch.where(better, mu / 3, mu * 4).clamp(1e-6, 1e6)
-    return R, t, logs
+    return R, t - torch.einsum("nij,nj->ni", R, torch.exp(logs) * centre), logs
 
 
 def distinct(models: list[int], poses: list[Pose], supports: list[int], energies: list[float],

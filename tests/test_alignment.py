@@ -69,6 +69,30 @@ def test_lm_recovers_a_9dof_pose_from_heatmaps():
         assert np.allclose(c.pose.R @ [0, 1, 0], [0, 0, 1], atol=1e-5)
 
 
+def test_where_the_file_leaves_the_origin_does_not_change_the_placement():
+    # The same model twice: once with its origin in its middle, once with the origin 8 voxels
+    # above it (a multiple of every pyramid level's voxel, so the heatmaps are exact shifts).
+    rng = np.random.default_rng(4)
+    middle = rng.uniform(-0.25, 0.25, (16, 3)) * [1, 0.6, 0.6]
+    d = np.array([0.0, -8 * DF_VOXEL, 0.0])
+    truth = upright_pose(-20, [1.0, 2.0, 0.5], [1.2, 0.9, 1.0])
+    scan, heat = posed_pairs(middle, truth, rng, noise=0.03)
+    scales, compat = np.tile([1.1, 1.0, 0.95], (16, 1)), rng.uniform(0.5, 1, 16)
+    centre = (middle.min(0) + middle.max(0)) / 2
+    as_is = align_models([ModelCorrespondences(scan, heat, scales, compat, centre)])
+    moved = align_models([ModelCorrespondences(scan, np.stack([gaussian_heatmap(p) for p in middle + d]), scales,
+                                               compat, centre + d)])
+    assert len(as_is) == len(moved) > 50
+    shift = np.eye(4)
+    shift[:3, 3] = d
+    apart = np.array([np.abs(b.pose.matrix() @ shift - a.pose.matrix()).max() for a, b in zip(as_is, moved)])
+    # A few restarts may part at a tie that float rounding breaks the other way; turned and
+    # scaled about the origin, most placements differed by millimetres.
+    assert np.mean(apart < 1e-4) > 0.9, np.round(apart, 4)
+    best = [min(range(len(c)), key=lambda i: c[i].energy) for c in (as_is, moved)]
+    assert best[0] == best[1] and apart[best[0]] < 1e-4
+
+
 def test_starts_from_every_high_peak_of_multimodal_heatmaps():
     rng = np.random.default_rng(3)
     cad = rng.uniform(-0.4, 0.4, (12, 3)) * [0.35, 0.8, 0.6]
@@ -274,17 +298,23 @@ def demo_scan():
     return load_scan_sdf(data.scan_mesh_path(SCAN_ID))
 
 
-def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
+def _demo_poses_off_the_truth():
+    """The demo room's true poses, and starts 10 cm off, turned 8 degrees and 10 % too big
+    (the heatmap poses' typical errors on new models), with each model's surface points."""
     data = Dataset(DEMO)
     annotation, library = data.annotation(SCAN_ID), data.library()
     truths, starts, surfaces = [], [], []
     for m in annotation.models:
         truth = Pose.from_matrix(annotation.cad_to_scan(m))
         truths.append(truth)
-        # 10 cm off, turned 8 degrees and 10 % too big: the heatmap poses' typical errors on new models.
         starts.append(Pose(truth.t + [0.08, -0.06, 0.02], matrix_to_quat(_yaw(np.radians([8.0]))[0] @ truth.R),
                            truth.s * 1.1))
         surfaces.append(cad_surface_points(load_cad_model(library.get(m.catid, m.id_cad).path, m.catid, m.id_cad).df))
+    return truths, starts, surfaces
+
+
+def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
+    truths, starts, surfaces = _demo_poses_off_the_truth()
     models = list(range(len(truths)))
     refined = refine_on_scan(demo_scan, starts, models, surfaces)
     before = np.array([np.linalg.norm(p.t - t.t) for p, t in zip(starts, truths)])
@@ -295,6 +325,19 @@ def test_refinement_moves_perturbed_poses_onto_the_scan(demo_scan):
     assert np.median([np.abs(p.s / t.s - 1).max() for p, t in zip(refined, truths)]) < 0.09
     unchanged = refine_on_scan(demo_scan, starts, models, surfaces, RefineSettings(iterations=0))
     assert [p.as_dict() for p in unchanged] == [p.as_dict() for p in starts]
+
+
+def test_refinement_does_not_depend_on_where_the_file_leaves_the_origin(demo_scan):
+    _, starts, surfaces = _demo_poses_off_the_truth()
+    models = list(range(len(starts)))
+    d = np.array([0.1, 0.3, -0.2])                 # every model's origin moved the same way
+    to_moved = np.eye(4)
+    to_moved[:3, 3] = -d
+    as_is = refine_on_scan(demo_scan, starts, models, surfaces)
+    moved = refine_on_scan(demo_scan, [Pose.from_matrix(p.matrix() @ to_moved) for p in starts], models,
+                           [s + d for s in surfaces])
+    for a, b in zip(as_is, moved):
+        np.testing.assert_allclose(b.matrix() @ np.linalg.inv(to_moved), a.matrix(), atol=1e-4)
 
 
 def test_refinement_gradient_is_the_central_difference_of_the_trilinear_sdf(demo_scan):
