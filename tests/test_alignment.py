@@ -331,13 +331,13 @@ def test_refinement_does_not_depend_on_where_the_file_leaves_the_origin(demo_sca
     _, starts, surfaces = _demo_poses_off_the_truth()
     models = list(range(len(starts)))
     d = np.array([0.1, 0.3, -0.2])                 # every model's origin moved the same way
-    to_moved = np.eye(4)
-    to_moved[:3, 3] = -d
+    moved_to_stored = np.eye(4)
+    moved_to_stored[:3, 3] = -d
     as_is = refine_on_scan(demo_scan, starts, models, surfaces)
-    moved = refine_on_scan(demo_scan, [Pose.from_matrix(p.matrix() @ to_moved) for p in starts], models,
+    moved = refine_on_scan(demo_scan, [Pose.from_matrix(p.matrix() @ moved_to_stored) for p in starts], models,
                            [s + d for s in surfaces])
     for a, b in zip(as_is, moved):
-        np.testing.assert_allclose(b.matrix() @ np.linalg.inv(to_moved), a.matrix(), atol=1e-4)
+        np.testing.assert_allclose(b.matrix() @ np.linalg.inv(moved_to_stored), a.matrix(), atol=1e-4)
 
 
 def test_refinement_gradient_is_the_central_difference_of_the_trilinear_sdf(demo_scan):
