@@ -140,7 +140,8 @@ def _yaw(angles: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the solver
 class _Problem:
-    """All restarts of all models: restart k of model m has pose (R, t, log s)[m, k], and each
+    """All restarts of all models: restart k of model m has pose (R, t, log s)[m, k], with t
+    where the model's box centre lands (:meth:`about_centres` converts), and each
     pair p of model m contributes one residual to every restart of m. Arrays are laid out
     pair-major, (P, K, ...), so each heatmap is sampled at the K points of its model's restarts
     in one grid_sample call; the 9x9 normal equations of all restarts come from one batched
