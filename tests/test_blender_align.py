@@ -10,7 +10,7 @@ from scan2cad.bench.oracle import OraclePredictor
 from scan2cad.blender import align, scene
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.alignment import UPRIGHT
-from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat
+from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, transform_points
 from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.results import Alignment, AlignmentResult, read_result_json
@@ -154,7 +154,7 @@ def test_collection_objects_as_cad_models(demo_scene):
     # Normalised: +Z up turned to +Y up, unit diagonal, inside the distance field's box.
     N = inputs.object_cads[model.key].normaliser
     local = np.array([v.co for v in mesh.vertices])
-    cad = local @ N[:3, :3].T + N[:3, 3]
+    cad = transform_points(N, local)
     assert np.abs(cad).max() <= 0.5 + 1 / 30
     assert np.linalg.norm(cad.max(0) - cad.min(0)) == pytest.approx(1.0)
     assert np.corrcoef(cad[:, 1], local[:, 2])[0, 1] > 1 - 1e-9  # Blender's up is the CAD frame's up
