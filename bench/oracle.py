@@ -16,6 +16,7 @@ import numpy as np
 from ..core.annotations import ScanAnnotation
 from ..core.cad_df import DF_DIM, cad_to_df_grid
 from ..core.geometry import transform_points
+from ..core.pipeline import CadModel
 from ..core.scan_sdf import ScanSDF
 from ..model.samples import heatmap_target
 
@@ -30,9 +31,12 @@ class OraclePairs:
 
 
 class OraclePredictor:
-    def __init__(self, annotation: ScanAnnotation, model_keys: list[str]):
-        """``model_keys[m]``: the ``<catid>_<id_cad>`` key of the m-th CAD field passed to predict."""
-        self.annotation, self.model_keys = annotation, model_keys
+    def __init__(self, annotation: ScanAnnotation, cads: list[CadModel]):
+        """``cads[m]``: the model whose field is the m-th passed to predict. The annotation's
+        poses are of the files' frames, the fields of the CAD frame (``CadModel.to_cad``)."""
+        self.annotation = annotation
+        self.model_keys = [c.key for c in cads]
+        self.file_to_cad = [np.eye(4) if c.to_cad is None else np.asarray(c.to_cad, dtype=np.float64) for c in cads]
 
     def predict(self, scan: ScanSDF, keypoints: np.ndarray, cad_dfs: np.ndarray, min_compatibility: float = 0.5,
                 max_pairs: int | None = None) -> OraclePairs:
@@ -43,15 +47,16 @@ class OraclePredictor:
         heatmaps, scales, pairs = [], [], []
         for m, key in enumerate(self.model_keys):
             for inst in (x for x in self.annotation.models if x.key == key):
-                M = self.annotation.cad_to_scan(inst)
+                M = self.annotation.cad_to_scan(inst) @ np.linalg.inv(self.file_to_cad[m])
                 local = transform_points(np.linalg.inv(M), keypoints)
                 grid = cad_to_df_grid(local)
                 inside = np.all((grid >= 0) & (grid <= DF_DIM - 1), axis=1)
+                centre = transform_points(self.file_to_cad[m], np.asarray(inst.center, dtype=np.float64)[None])[0]
                 near = np.zeros(len(keypoints), dtype=bool)
                 near[inside] = map_coordinates(cad_dfs[m], grid[inside].T, order=1) < 2.0
                 for k in np.flatnonzero(near & (compat[:, m] == 0)):
                     compat[k, m] = 1.0
-                    heatmaps.append(heatmap_target(local[k], inst.sym, np.asarray(inst.center)))
+                    heatmaps.append(heatmap_target(local[k], inst.sym, centre))
                     scales.append(np.linalg.norm(M[:3, :3], axis=0))
                     pairs.append((k, m))
         order = np.argsort([-compat[k, m] for k, m in pairs], kind="stable")

@@ -146,7 +146,7 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
             if scene_predictor is None:  # ground-truth correspondences (bench --oracle)
                 from .oracle import OraclePredictor
 
-                scene_predictor = OraclePredictor(data.annotation(id_scan), [c.key for c in cads])
+                scene_predictor = OraclePredictor(data.annotation(id_scan), cads)
             result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
         write_predictions_csv(out / "predictions" / f"{id_scan}.csv", result.alignments)
         write_result_json(out / "results" / f"{id_scan}.json", result)

@@ -6,9 +6,8 @@ worker thread under the UI, directly in background mode) through :class:`AlignJo
 only :func:`apply_result`, on the main thread again, touches the scene.
 
 A CAD model given as a Blender object is used in its own local frame: Blender's +Z up is
-turned to the ShapeNet frame's +Y up and the mesh scaled to a unit box diagonal (centred
-if need be), the frame the network was trained in, as model files in other frames are
-(``core.meshes.cad_normaliser``); the placed duplicate's ``matrix_world`` is the pose
+turned to the ShapeNet frame's +Y up and the mesh scaled to a unit box diagonal and centred
+on its box, the frame the network sees, as model files are (``core.meshes.cad_normaliser``); the placed duplicate's ``matrix_world`` is the pose
 composed with that normalisation, so it shows the object itself, at its own size units.
 """
 from __future__ import annotations

@@ -120,21 +120,22 @@ def load_cad_mesh(path: str | Path) -> MeshData:
 
 CAD_UP_AXES = ("y", "z")
 # ShapeNet's model_normalized boxes have a diagonal of 1 to rounding; a model within 2 % of it
-# that also lies inside the distance field's box is taken as in that frame already.
+# keeps its size.
 _UNIT_DIAGONAL_TOLERANCE = 0.02
-_DF_BOX_HALF = 0.5 + 1.0 / 30.0   # [-0.5, 0.5]^3 and the field's one voxel of padding
 
 
-def cad_normaliser(vertices: np.ndarray, up: str = "y") -> np.ndarray | None:
-    """4x4 from a CAD file's frame to the frame the network and the distance field expect
-    (ShapeNet's model_normalized: +Y up, box diagonal 1, inside [-0.5, 0.5]^3), or None when
-    the file is in it already (ShapeNet's own models, the synthetic library's).
+def cad_normaliser(vertices: np.ndarray, up: str = "y") -> np.ndarray:
+    """4x4 from a CAD file's frame to the frame the network and the distance field see:
+    ShapeNet's model_normalized orientation and size (+Y up, box diagonal 1), centred on the
+    model's box.
 
     A +Z-up file (``up="z"``: PLY and STL from CAD tools, ModelNet) is turned to +Y up. A
-    model of another size (metres, millimetres) is scaled to a unit diagonal about its
-    origin, which ShapeNet also leaves where the modeller put it, and centred on its box only
-    if it would otherwise stick out of the distance field's box (an origin at a corner or far
-    away). The front stays where it is: the alignment searches the heading."""
+    model of another size (metres, millimetres) is scaled to a unit diagonal. Every model,
+    ShapeNet's own too, is moved so that its box centre is the origin: ShapeNet leaves the
+    origin where the modeller put it, often near the bottom of the box, and the network finds
+    correspondences better for a model in the middle of its field than for one near the
+    field's edge (docs/BENCHMARKS.md, "CAD models centred in their fields"). The front stays
+    where it is: the alignment searches the heading."""
     if up not in CAD_UP_AXES:
         raise ValueError(f"unknown up axis {up!r} for CAD models: use one of {', '.join(CAD_UP_AXES)}")
     turn = Z_UP_TO_Y_UP if up == "z" else np.eye(4)
@@ -143,18 +144,10 @@ def cad_normaliser(vertices: np.ndarray, up: str = "y") -> np.ndarray | None:
     diagonal = float(np.linalg.norm(hi - lo))
     if not diagonal > 0:
         raise ValueError("the model is a single point")
-
-    def inside(lo, hi) -> bool:
-        return max(-lo.min(), hi.max()) <= _DF_BOX_HALF
-
-    if abs(diagonal - 1.0) <= _UNIT_DIAGONAL_TOLERANCE and inside(lo, hi):
-        return None if up == "y" else turn
-    scale = np.diag([1 / diagonal] * 3 + [1.0])
-    if inside(lo / diagonal, hi / diagonal):
-        return scale @ turn
-    centre = np.eye(4)
-    centre[:3, 3] = -(lo + hi) / 2
-    return scale @ centre @ turn
+    size = 1.0 if abs(diagonal - 1.0) <= _UNIT_DIAGONAL_TOLERANCE else 1.0 / diagonal
+    normaliser = np.diag([size] * 3 + [1.0])
+    normaliser[:3, 3] = -size * (lo + hi) / 2
+    return normaliser @ turn
 
 
 def cad_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -46,7 +46,8 @@ class Cancelled(Exception):
 @dataclass
 class CadModel:
     """One CAD model to place: its identity, its 32^3 distance field and its box, in the CAD
-    frame (ShapeNet's model_normalized frame; a file in another is mapped by ``to_cad``)."""
+    frame (ShapeNet's model_normalized orientation and size; a model file is mapped into it,
+    centred on its box, by ``to_cad``)."""
 
     catid: str
     id_cad: str
@@ -87,16 +88,15 @@ def load_cad_model(path: str | Path, catid: str, id_cad: str, sym: str = SYM_NON
                    cache_dir: str | Path | None = None, up: str = "y") -> CadModel:
     """A CAD model from its mesh file; its distance field is computed once and cached by content.
 
-    ``up``: the axis up in the file ("y": ShapeNet's; "z"). A file not in ShapeNet's
-    normalised frame (another size, another up axis) is mapped into it
-    (:func:`meshes.cad_normaliser`), and its placements come back in the file's own frame."""
+    ``up``: the axis up in the file ("y": ShapeNet's; "z"). The file is mapped into the CAD
+    frame (:func:`meshes.cad_normaliser`: turned, scaled, centred on its box), and its
+    placements come back in the file's own frame."""
     mesh = load_cad_mesh(path)
     try:
         to_cad = cad_normaliser(mesh.vertices, up)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
-    if to_cad is not None:
-        mesh.vertices = transform_points(to_cad, mesh.vertices)
+    mesh.vertices = transform_points(to_cad, mesh.vertices)
     center, bbox = cad_box(mesh.vertices)
     if not np.all(bbox > 0):
         raise ValueError(f"{path}: the model is flat or a point (box half extents {bbox.round(4).tolist()})")

@@ -16,7 +16,7 @@ from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, 
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg
-from scan2cad.core.meshes import MeshData, load_cad_mesh
+from scan2cad.core.meshes import MeshData, cad_box, load_cad_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
                                   front_openness, prune)
@@ -305,11 +305,12 @@ def _demo_poses_off_the_truth():
     annotation, library = data.annotation(SCAN_ID), data.library()
     truths, starts, surfaces = [], [], []
     for m in annotation.models:
-        truth = Pose.from_matrix(annotation.cad_to_scan(m))
+        cad = load_cad_model(library.get(m.catid, m.id_cad).path, m.catid, m.id_cad)
+        truth = Pose.from_matrix(annotation.cad_to_scan(m) @ np.linalg.inv(cad.to_cad))  # of the CAD frame
         truths.append(truth)
         starts.append(Pose(truth.t + [0.08, -0.06, 0.02], matrix_to_quat(_yaw(np.radians([8.0]))[0] @ truth.R),
                            truth.s * 1.1))
-        surfaces.append(cad_surface_points(load_cad_model(library.get(m.catid, m.id_cad).path, m.catid, m.id_cad).df))
+        surfaces.append(cad_surface_points(cad.df))
     return truths, starts, surfaces
 
 
@@ -404,7 +405,7 @@ def _scene_cads(data):
 def test_pipeline_with_true_correspondences_places_the_demo_objects(demo_scan, tmp_path):
     data = Dataset(DEMO)
     cads = _scene_cads(data)
-    oracle = OraclePredictor(data.annotation(SCAN_ID), [c.key for c in cads])
+    oracle = OraclePredictor(data.annotation(SCAN_ID), cads)
     stages = []
     result = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID, progress=lambda s, f: stages.append((s, f)))
     assert [s for s, _ in stages] == ["voxelize", "keypoints", "correspondences", "alignment", "refinement", "pruning"]
@@ -466,15 +467,19 @@ def _write_obj(path, vertices, faces):
 def test_cad_files_of_any_size_and_up_axis_are_mapped_into_the_shapenet_frame(tmp_path):
     chair = next(e for e in Dataset(DEMO).library().entries() if e.catid == "03001627")
     original = load_cad_model(chair.path, chair.catid, chair.id_cad, cache_dir=tmp_path / "cache")
-    assert original.to_cad is None  # a ShapeNet-frame file is used as it is
     raw = load_cad_mesh(chair.path)
-    # Millimetres, +Z up: turned and scaled back exactly, the modeller's origin kept.
+    # A ShapeNet-frame file keeps its size and turn; only its box centre moves to the origin.
+    raw_centre, _ = cad_box(raw.vertices)
+    assert np.linalg.norm(raw_centre) > 0.02  # the demo chair's origin is off its box centre (3.3 cm)
+    assert np.allclose(original.to_cad, [[1, 0, 0, -raw_centre[0]], [0, 1, 0, -raw_centre[1]],
+                                         [0, 0, 1, -raw_centre[2]], [0, 0, 0, 1]], atol=1e-12)
+    assert np.allclose(original.center, 0, atol=1e-12)
+    # Millimetres, +Z up: turned, scaled and centred into the same frame exactly.
     mm = _write_obj(tmp_path / "mm" / "chair.obj", raw.vertices @ Z_UP_TO_Y_UP[:3, :3] * 1000, raw.faces)
     model = load_cad_model(mm, "03001627", "mm", up="z", cache_dir=tmp_path / "cache")
     assert np.allclose(model.df, original.df, atol=1e-3)
     assert np.allclose(model.center, original.center, atol=1e-6) and np.allclose(model.bbox, original.bbox, atol=1e-6)
-    # Metres with the origin at a corner of the box: the box would stick out of the
-    # distance field's, so the model is centred as well as scaled.
+    # Metres with the origin at a corner of the box: scaled and centred.
     lo, hi = raw.vertices.min(0), raw.vertices.max(0)
     corner = _write_obj(tmp_path / "m" / "chair.obj", (raw.vertices - lo) * 0.9, raw.faces)
     model = load_cad_model(corner, "03001627", "corner", cache_dir=tmp_path / "cache")
@@ -503,7 +508,7 @@ def test_cad_files_of_any_size_and_up_axis_are_mapped_into_the_shapenet_frame(tm
 def test_pipeline_places_cad_files_in_millimetres_and_z_up_where_it_places_their_originals(demo_scan, tmp_path):
     data = Dataset(DEMO)
     cads = _scene_cads(data)
-    oracle = OraclePredictor(data.annotation(SCAN_ID), [c.key for c in cads])
+    oracle = OraclePredictor(data.annotation(SCAN_ID), cads)
     variants = []
     for i, c in enumerate(cads):
         raw = load_cad_mesh(c.path)

@@ -103,7 +103,7 @@ def test_errors_and_cancel_leave_the_scene_unchanged(demo_scene, tmp_path):
     # A cancelled job stops between stages and never reaches the scene.
     props.scan_object = demo_scene
     inputs = align.gather_inputs(bpy.context)
-    job = align.AlignJob(inputs, predictor=OraclePredictor(Dataset(DEMO).annotation(SCAN_ID), [c.key for c in inputs.cads]))
+    job = align.AlignJob(inputs, predictor=OraclePredictor(Dataset(DEMO).annotation(SCAN_ID), inputs.cads))
     job.cancel()
     with pytest.raises(Cancelled):
         job.run()
@@ -126,12 +126,13 @@ def test_a_folder_of_z_up_millimetre_models_is_placed_as_their_shapenet_original
     inputs = align.gather_inputs(bpy.context)
     (cad,) = inputs.cads
     assert cad.catid == "chairs" and np.allclose(cad.df, load_cad_model(original, chair.catid, chair.id_cad).df, atol=1e-3)
-    # Placed at the chair's annotated pose (of the CAD frame), the file's mesh lands where the
-    # ShapeNet original does.
-    pose = Pose.from_matrix(data.annotation(SCAN_ID).cad_to_scan(chair))
+    # Placed at the chair's annotated pose (taken to the CAD frame), the file's mesh lands where
+    # the ShapeNet original does.
+    truth = data.annotation(SCAN_ID).cad_to_scan(chair)
+    pose = Pose.from_matrix(truth @ np.linalg.inv(load_cad_model(original, chair.catid, chair.id_cad).to_cad))
     align.apply_result(bpy.context, inputs, AlignmentResult(SCAN_ID, [cad.alignment(pose, {"confidence": 0.9})]))
     (obj,) = bpy.data.collections[align.RESULT_COLLECTION].objects
-    assert np.allclose(align.mesh_data_of(obj, world=True).vertices, pose.apply(raw.vertices), atol=1e-4)
+    assert np.allclose(align.mesh_data_of(obj, world=True).vertices, transform_points(truth, raw.vertices), atol=1e-4)
 
 
 def test_collection_objects_as_cad_models(demo_scene):
