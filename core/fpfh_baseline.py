@@ -124,8 +124,10 @@ def scan_points(scan: ScanSDF) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _thin(points: np.ndarray, normals: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per ``spacing`` cell (the first), so both clouds have the scan's density."""
-    cells = np.floor(points / spacing).astype(np.int64)
+    """One point per ``spacing`` cell (the first), so both clouds have the scan's density. The
+    cells start at the cloud's lowest corner, so that a model's cloud does not depend on where
+    its file leaves the origin."""
+    cells = np.floor((points - points.min(0)) / spacing).astype(np.int64) if len(points) else np.zeros((0, 3), np.int64)
     _, first = np.unique(cells, axis=0, return_index=True)
     first.sort()
     return points[first], normals[first]
@@ -173,6 +175,14 @@ def fpfh_at(points: np.ndarray, normals: np.ndarray, queries: np.ndarray, radius
     from scipy.spatial import cKDTree
 
     o3d = _require_open3d()
+    # A CAD model's flat faces put many pair features exactly on FPFH's bin edges, where the
+    # last bit of a coordinate picks the bin (a cloud moved by 1e-16 m changed descriptors by
+    # up to 2 of 200). Taken from the cloud's lowest corner and rounded to a nanometre, the
+    # numbers, and so the descriptors, are the same wherever the model's file leaves its origin.
+    corner = points.min(0) if len(points) else np.zeros(3)
+    points = np.round(points - corner, 9)
+    normals = np.round(normals, 9)
+    queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3) - corner
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     cloud.normals = o3d.utility.Vector3dVector(normals)
     features = o3d.pipelines.registration.compute_fpfh_feature(

@@ -18,6 +18,7 @@ from scan2cad.core.fpfh_baseline import (
     ransac,
 )
 from scan2cad.core.geometry import quat_to_matrix
+from scan2cad.core.meshes import load_cad_mesh
 from scan2cad.core.pipeline import load_cad_model
 from scan2cad.core.scan_sdf import scan_sdf_from_mesh
 
@@ -68,7 +69,7 @@ def test_class_average_scales_are_the_annotations_means():
     assert set(table) >= {"chair", "table", "*"}
 
 
-def test_fpfh_places_a_sofa_in_a_clean_scan_of_it():
+def test_fpfh_places_a_sofa_in_a_clean_scan_of_it(tmp_path):
     # A clean scan of one distinctive model, so the baseline has a fair chance. (Even on clean
     # scans it often lands a quarter or half turn off on chairs and cabinets, a shelf's height
     # off on bookshelves, and a table set beside the sofa takes the sofa's keypoints: the
@@ -85,7 +86,8 @@ def test_fpfh_places_a_sofa_in_a_clean_scan_of_it():
                               progress=lambda s, f: stages.append(s))
     assert stages == ["voxelize", "keypoints", "descriptors", "registration"]
     first = result.alignments[0]
-    assert len(result.alignments) == 1 and first.key == sofa.key
+    # A weaker second placement may follow, on keypoints the first left over.
+    assert first.key == sofa.key and all(a.scores["support"] < first.scores["support"] for a in result.alignments[1:])
     assert np.linalg.norm(first.pose.t - truth.t) < 0.2
     relative = quat_to_matrix(first.pose.q) @ R.T
     assert np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1, 1))) < 20
@@ -93,6 +95,17 @@ def test_fpfh_places_a_sofa_in_a_clean_scan_of_it():
     # The same inputs give the same result.
     again = align_scene_fpfh(scan, cads, FpfhSettings(class_scales={"*": scale.tolist()}))
     assert [a.pose.as_dict() for a in again.alignments] == [a.pose.as_dict() for a in result.alignments]
+    # So does the file with its origin elsewhere: its mesh lands in the same places.
+    import trimesh
+
+    raw = load_cad_mesh(sofa.path)
+    moved = tmp_path / "sofa.obj"
+    trimesh.Trimesh(raw.vertices + [0.11, -0.23, 0.07], raw.faces, process=False).export(moved)
+    elsewhere = align_scene_fpfh(scan, [load_cad_model(moved, sofa.catid, sofa.id_cad)],
+                                 FpfhSettings(class_scales={"*": scale.tolist()}))
+    assert len(elsewhere.alignments) == len(result.alignments)
+    for a, b in zip(elsewhere.alignments, result.alignments):
+        assert np.allclose(a.pose.apply(load_cad_mesh(moved).vertices), b.pose.apply(raw.vertices), atol=1e-6)
 
 
 def _unsymmetric():
