@@ -7,8 +7,9 @@ only :func:`apply_result`, on the main thread again, touches the scene.
 
 A CAD model given as a Blender object is used in its own local frame: Blender's +Z up is
 turned to the ShapeNet frame's +Y up and the mesh scaled to a unit box diagonal and centred
-on its box, the frame the network sees, as model files are (``core.meshes.cad_normaliser``); the placed duplicate's ``matrix_world`` is the pose
-composed with that normalisation, so it shows the object itself, at its own size units.
+on its box, the frame the network sees, as model files are (``core.meshes.cad_normaliser``);
+the placed duplicate's ``matrix_world`` is the pose composed with that normalisation, so it
+shows the object itself, at its own size units.
 """
 from __future__ import annotations
 

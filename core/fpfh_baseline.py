@@ -175,10 +175,11 @@ def fpfh_at(points: np.ndarray, normals: np.ndarray, queries: np.ndarray, radius
     from scipy.spatial import cKDTree
 
     o3d = _require_open3d()
-    # A CAD model's flat faces put many pair features exactly on FPFH's bin edges, where the
-    # last bit of a coordinate picks the bin (a cloud moved by 1e-16 m changed descriptors by
-    # up to 2 of 200). Taken from the cloud's lowest corner and rounded to a nanometre, the
-    # numbers, and so the descriptors, are the same wherever the model's file leaves its origin.
+    # Open3D's descriptors of a CAD cloud change with the last bits of its coordinates: the
+    # same cloud from a file with another origin (points 2e-16 m apart once both are taken
+    # from their lowest corner) had histogram bins up to 2 apart, of a feature's 100. Taken
+    # from the lowest corner and rounded to a nanometre, the numbers, and so the
+    # descriptors, are the same wherever the model's file leaves its origin.
     corner = points.min(0) if len(points) else np.zeros(3)
     points = np.round(points - corner, 9)
     normals = np.round(normals, 9)
