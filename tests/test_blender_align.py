@@ -125,11 +125,12 @@ def test_a_folder_of_z_up_millimetre_models_is_placed_as_their_shapenet_original
     props.cad_up = "z"
     inputs = align.gather_inputs(bpy.context)
     (cad,) = inputs.cads
-    assert cad.catid == "chairs" and np.allclose(cad.df, load_cad_model(original, chair.catid, chair.id_cad).df, atol=1e-3)
+    shapenet = load_cad_model(original, chair.catid, chair.id_cad)
+    assert cad.catid == "chairs" and np.allclose(cad.df, shapenet.df, atol=1e-3)
     # Placed at the chair's annotated pose (taken to the CAD frame), the file's mesh lands where
     # the ShapeNet original does.
     truth = data.annotation(SCAN_ID).cad_to_scan(chair)
-    pose = Pose.from_matrix(truth @ np.linalg.inv(load_cad_model(original, chair.catid, chair.id_cad).to_cad))
+    pose = Pose.from_matrix(truth @ np.linalg.inv(shapenet.to_cad))
     align.apply_result(bpy.context, inputs, AlignmentResult(SCAN_ID, [cad.alignment(pose, {"confidence": 0.9})]))
     (obj,) = bpy.data.collections[align.RESULT_COLLECTION].objects
     assert np.allclose(align.mesh_data_of(obj, world=True).vertices, transform_points(truth, raw.vertices), atol=1e-4)
