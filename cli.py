@@ -96,6 +96,12 @@ def _cmd_bench_stages(args) -> int:
     return 0
 
 
+def _cad_frame_argument(p) -> None:
+    p.add_argument("--cad-frame", default="centred", choices=["centred", "file"],
+                   help="CAD fields centred on each model's box, as the pipeline feeds them (default), or where the "
+                        "files leave the models (the shipped weights' first two training stages)")
+
+
 def _cmd_train(args) -> int:
     import torch
 
@@ -108,7 +114,7 @@ def _cmd_train(args) -> int:
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
-                             init=args.init)
+                             init=args.init, cad_frame=args.cad_frame)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
@@ -122,7 +128,7 @@ def _cmd_eval_correspondences(args) -> int:
     if not args.samples and not args.data:
         raise ValueError("give --data DATASET (validation samples are built from it) or --samples FOLDER")
     folder = args.samples or validation_samples(args.data, args.split)
-    figures = evaluate_correspondences(folder, args.weights, limit=args.limit)
+    figures = evaluate_correspondences(folder, args.weights, limit=args.limit, cad_frame=args.cad_frame)
     print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} %, "
           f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %), "
           f"scale error {figures['scale_error_percent']:.1f} %")
@@ -511,6 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--init", help="start from these trained weights (a second stage: no pre-training, its own "
                                   "learning-rate schedule)")
+    _cad_frame_argument(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval-correspondences", help="heatmap F1, compatibility AP and scale error (paper Table 1)",
@@ -522,6 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="weights file (default: model/weights/ shipped ones)")
     p.add_argument("--limit", type=int, help="evaluate only the first N samples")
     p.add_argument("--json", help="write the figures (and the PR curve) to this JSON file")
+    _cad_frame_argument(p)
     p.set_defaults(func=_cmd_eval_correspondences)
 
     p = sub.add_parser("align", help="align CAD models to a scan: posed models as JSON, CSV, .glb and a picture",

@@ -36,14 +36,20 @@ def validation_samples(dataset: str | Path, split: str = "val", cache: str | Pat
     path = data.root / "splits" / f"{split}.txt"
     ids = path.read_text().split() if path.is_file() else list(data.annotations())
     folder = Path(cache) if cache else data.root / ".scan2cad" / f"{split}_samples"
-    if not (folder / "report.json").is_file():
+    if not (folder / "report.json").is_file() or not _has_centred_fields(folder):
         make_samples(data.root, folder, ids, SampleSettings(seed=7), progress=False)
     return folder
 
 
+def _has_centred_fields(folder: Path) -> bool:
+    """False for a samples folder cached before samples held the pipeline's centred CAD fields."""
+    with np.load(folder / "cads.npz") as cads:
+        return "centred_dfs" in cads.files
+
+
 @torch.no_grad()
 def evaluate_correspondences(samples: str | Path, weights: str | Path | None = None, limit: int | None = None,
-                             batch: int = 32) -> dict:
+                             batch: int = 32, cad_frame: str = "centred") -> dict:
     """The figures over all samples, and ``per_class``: the same figures over the samples of each
     benchmark class's CAD models (its positives against the negatives that pair a scan point
     with one of its models), which shows the classes the network does not carry to unseen models."""
@@ -52,7 +58,7 @@ def evaluate_correspondences(samples: str | Path, weights: str | Path | None = N
     metrics = CorrespondenceMetrics()
     per_class: dict[str, CorrespondenceMetrics] = {}
     items, classes = [], []
-    for i, s in enumerate(iterate_samples(samples, shuffle=False)):
+    for i, s in enumerate(iterate_samples(samples, shuffle=False, cad_frame=cad_frame)):
         if limit is not None and i >= limit:
             break
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))

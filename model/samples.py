@@ -19,6 +19,12 @@ units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the
 fields of every model the shards refer to, so a DF is stored once, not per sample.
 :class:`SampleStore` holds them in memory (compressed) for training, from one folder or
 several; :func:`iterate_samples` streams them back for evaluation.
+
+CAD frames: ``cads.npz`` holds each model's field twice, where its file leaves the model
+(``dfs``; the samples' CAD points and centres are in this frame) and in the frame the pipeline
+feeds the network (``centred_dfs``, with ``to_cad`` from ``core.meshes.cad_normaliser``: the
+model centred on its box). Both readers give the pipeline's frame unless asked for
+``cad_frame="file"``, the frame of the shipped weights' first two training stages.
 """
 from __future__ import annotations
 
@@ -37,7 +43,7 @@ from ..core.categories import benchmark_class
 from ..core.datasets import Dataset
 from ..core.fileio import atomic_output, write_json
 from ..core.geometry import symmetry_order, transform_points
-from ..core.meshes import cad_box, load_cad_mesh
+from ..core.meshes import MeshData, cad_box, cad_normaliser, load_cad_mesh
 from ..core.progress import Progress
 from ..core.scan_sdf import ScanSDF, load_dataset_scan_sdf
 
@@ -127,6 +133,30 @@ def stretch_cad(df: np.ndarray, kp_cad: np.ndarray, scale: np.ndarray, centre_ca
     resampled = affine_transform(df, inverse, offset=c - inverse * c, order=1, mode="nearest")
     stretched = (resampled * np.prod(factors) ** (1 / 3)).astype(np.float32)
     return stretched, centre_cad + factors * (kp_cad - centre_cad), (scale / factors).astype(np.float32)
+
+
+CAD_FRAMES = ("centred", "file")
+
+
+def _frame_of(cads: np.lib.npyio.NpzFile, folder: Path, cad_frame: str) -> tuple:
+    """(fields, to_cad) of a folder's models in ``cad_frame``: to_cad (n, 4, 4) takes the
+    samples' stored CAD points into the fields' frame (the identity for the file frame)."""
+    if cad_frame not in CAD_FRAMES:
+        raise ValueError(f"unknown CAD frame {cad_frame!r}: use one of {', '.join(CAD_FRAMES)}")
+    n = len(cads["keys"])
+    if cad_frame == "file":
+        return cads["dfs"], np.broadcast_to(np.eye(4), (n, 4, 4))
+    if "centred_dfs" not in cads.files:
+        raise ValueError(f"{folder}: made before samples held the centred CAD fields the pipeline uses; "
+                         "make it again with 'scan2cad samples', or read it with the file frame")
+    return cads["centred_dfs"], cads["to_cad"].astype(np.float64)
+
+
+def _into_frame(to_cad: np.ndarray, points: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CAD points (n, 3) and ground-truth scales (n, 3) of samples whose models are mapped
+    by ``to_cad`` (n, 4, 4): a model made smaller by the map is placed with a larger scale."""
+    moved = np.einsum("nij,nj->ni", to_cad[:, :3, :3], points) + to_cad[:, :3, 3]
+    return moved, scales / np.linalg.norm(to_cad[:, :3, :3], axis=1)
 
 
 def quantise(crop: np.ndarray, truncation: float) -> np.ndarray:
@@ -246,7 +276,7 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
     splits = {info[k][0] for k in used if k in info}
     pool = sorted(used | {e.key for e in library.entries() if e.key in info and info[e.key][0] in splits})
     sym_of = {k: v[1] for k, v in info.items()} | {m.key: m.sym for s in annotations.values() for m in s.models}
-    cads, dfs = {}, []
+    cads, dfs, centred_dfs, to_cads = {}, [], [], []
     for key in pool:
         catid, id_cad = key.split("_", 1)
         path = library.get(catid, id_cad).path
@@ -255,10 +285,16 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
         surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
         cads[key] = CadInfo(key, catid, sym_of.get(key, "__SYM_NONE"), centre, surface)
         dfs.append(cached_distance_field(path, cache_dir))
+        # The field exactly as the pipeline computes it (core.pipeline.load_cad_model).
+        to_cad = cad_normaliser(mesh.vertices)
+        in_cad = MeshData(transform_points(to_cad, mesh.vertices), mesh.faces)
+        centred_dfs.append(cached_distance_field(path, cache_dir, to_cad, cad_mesh=in_cad))
+        to_cads.append(to_cad)
     with atomic_output(out / "cads.npz", "wb") as f:
         np.savez_compressed(f, keys=np.array(pool), dfs=np.stack(dfs).astype(np.float16),
                             syms=np.array([cads[k].sym for k in pool]),
-                            centres=np.stack([cads[k].centre for k in pool]).astype(np.float32))
+                            centres=np.stack([cads[k].centre for k in pool]).astype(np.float32),
+                            centred_dfs=np.stack(centred_dfs).astype(np.float16), to_cad=np.stack(to_cads))
 
     bar = Progress(len(scan_ids), "samples") if progress else None
     results = []
@@ -310,19 +346,22 @@ class SampleStore:
     a 60-scene dataset's 41,421 training samples take 1.35 GiB instead of 10.1 (loaded in 77 s
     to 100 s on 2 cores), and a crop decompresses in under a millisecond, in the prefetch thread."""
 
-    def __init__(self, folders: str | Path | Sequence[str | Path], max_gib: float = 16.0, progress: bool = False):
+    def __init__(self, folders: str | Path | Sequence[str | Path], max_gib: float = 16.0, progress: bool = False,
+                 cad_frame: str = "centred"):
         folders = [Path(folders)] if isinstance(folders, (str, Path)) else [Path(f) for f in folders]
         if not folders:
             raise ValueError("no samples folder given")
         self.keys: list[str] = []
-        dfs, self.syms, centres = [], [], []
+        dfs, self.syms, centres, to_cads = [], [], [], []
         index: dict[str, int] = {}
         shards = []
         for folder in folders:
             if not (folder / "cads.npz").is_file():
                 raise FileNotFoundError(f"{folder}: not a samples folder (no cads.npz); make one with 'scan2cad samples'")
             with np.load(folder / "cads.npz") as c:
-                for key, df, sym, centre in zip(c["keys"], c["dfs"], c["syms"], c["centres"]):
+                fields, to_cad = _frame_of(c, folder, cad_frame)
+                centres_in_frame = _into_frame(to_cad, c["centres"].astype(np.float64), np.ones((len(to_cad), 3)))[0]
+                for key, df, sym, centre, m in zip(c["keys"], fields, c["syms"], centres_in_frame, to_cad):
                     key = str(key)
                     if key in index:  # the same model in two folders (two sample sets of one dataset)
                         if not np.allclose(dfs[index[key]], df, atol=1e-3):
@@ -335,6 +374,7 @@ class SampleStore:
                     dfs.append(df.astype(np.float32))
                     self.syms.append(str(sym))
                     centres.append(centre)
+                    to_cads.append(m)
             found = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
             if not found:
                 raise FileNotFoundError(f"{folder}: no sample shards")
@@ -366,6 +406,8 @@ class SampleStore:
                     bar.update(note=f"{held / 2 ** 30:.2f} GiB held")
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
+        kp_cad, scale = _into_frame(np.stack(to_cads)[self.cad], self.kp_cad.astype(np.float64), self.scale)
+        self.kp_cad, self.scale = kp_cad.astype(np.float32), scale.astype(np.float32)
         self.held_bytes = held
         self._extents: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -398,7 +440,7 @@ class SampleStore:
 
 
 def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,
-                    kinds: tuple[int, ...] | None = None, symmetric: bool = True):
+                    kinds: tuple[int, ...] | None = None, symmetric: bool = True, cad_frame: str = "centred"):
     """Stream samples as dicts of float arrays: scan (64^3, metres), cad (32^3, voxel units),
     heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time (little memory;
     for evaluation, where order does not matter; training draws from a :class:`SampleStore`).
@@ -406,7 +448,9 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
     folder = Path(folder)
     with np.load(folder / "cads.npz") as c:
         keys = list(c["keys"])
-        dfs, syms, centres = c["dfs"].astype(np.float32), list(c["syms"]), c["centres"]
+        fields, to_cad = _frame_of(c, folder, cad_frame)
+        dfs, syms = fields.astype(np.float32), list(c["syms"])
+        centres = _into_frame(to_cad, c["centres"].astype(np.float64), np.ones((len(keys), 3)))[0]
     index = {k: i for i, k in enumerate(keys)}
     shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
     rng = np.random.default_rng(seed)
@@ -427,8 +471,9 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
             c = index[str(d["cad_key"][i])]
             label = int(d["label"][i])
             sym = syms[c] if symmetric else "__SYM_NONE"
-            heat = (heatmap_target(d["kp_cad"][i].astype(np.float64), sym, centres[c]) if label
+            kp_cad, scale = _into_frame(to_cad[c][None], d["kp_cad"][i][None].astype(np.float64), d["scale"][i][None])
+            heat = (heatmap_target(kp_cad[0], sym, centres[c]) if label
                     else np.zeros((DF_DIM,) * 3, dtype=np.float32))
             yield {"scan": dequantise(d["crops"][i], float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
-                   "scale": np.nan_to_num(d["scale"][i]), "label": label, "kind": int(d["kind"][i]),
+                   "scale": np.nan_to_num(scale[0]).astype(np.float32), "label": label, "kind": int(d["kind"][i]),
                    "cad_key": keys[c]}

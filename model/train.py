@@ -18,6 +18,9 @@
   ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
+- ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
+  (the default), or ``file``: where the files leave the models, as in the shipped weights'
+  first two stages (``make weights``).
 """
 from __future__ import annotations
 
@@ -62,6 +65,11 @@ class TrainSettings:
     val_samples: int = 600
     max_minutes: float | None = None
     init: str | None = None       # weights file to start from (a second stage): no pre-training, a fresh optimiser
+    cad_frame: str = "centred"    # the CAD fields as the pipeline feeds them, or "file": where the files leave the models
+
+
+# Settings that runs made before they existed ran with, where that differs from today's default.
+_BEFORE_THE_SETTING = {"cad_frame": "file"}
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
@@ -154,9 +162,9 @@ def _prefetch(generator, depth: int = 3):
         yield q.get()
 
 
-def validation_batches(folder: Path, count: int, batch: int = 32):
+def validation_batches(folder: Path, count: int, batch: int = 32, cad_frame: str = "centred"):
     items = []
-    for s in iterate_samples(folder, shuffle=True, seed=12345):
+    for s in iterate_samples(folder, shuffle=True, seed=12345, cad_frame=cad_frame):
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
         if len(items) == count:
             break
@@ -217,7 +225,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     # Checked before the samples load (minutes for several folders) and before the run folder
     # is made, so that a wrong --init fails at once and leaves no half-made run behind.
     start_from = _weights_to_start_from(settings) if settings.init and not checkpoint.is_file() else None
-    store = SampleStore(folders, progress=progress)
+    store = SampleStore(folders, progress=progress, cad_frame=settings.cad_frame)
     if len(store) < settings.batch:
         raise ValueError(f"{', '.join(map(str, folders))}: {len(store)} samples, fewer than one batch of {settings.batch}")
     torch.manual_seed(settings.seed)
@@ -235,8 +243,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
 
     if checkpoint.is_file():
         state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        # A run from before a setting existed ran with its default.
-        made_with = {**json.loads(json.dumps(asdict(TrainSettings()))), **state["settings"]}
+        # A run from before a setting existed ran with its default then.
+        made_with = {**json.loads(json.dumps(asdict(TrainSettings()))), **_BEFORE_THE_SETTING, **state["settings"]}
         if made_with != json.loads(json.dumps(asdict(settings))):
             raise ValueError(f"{checkpoint} was made with other settings; use another --out or the same settings")
         net.load_state_dict(state["model"])
@@ -258,7 +266,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         opt.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["optimizer"])
     switches = LossSwitches(compat=settings.compat, scale=settings.scale)
     val_folder = Path(val_samples) if val_samples else None
-    val = validation_batches(val_folder, settings.val_samples) if val_folder else None
+    val = validation_batches(val_folder, settings.val_samples, cad_frame=settings.cad_frame) if val_folder else None
 
     # Resuming starts the batch sequence where the checkpoint left it: the same batches as an
     # uninterrupted run would see next.

@@ -207,7 +207,7 @@ def test_one_store_over_several_folders_keeps_every_sample_and_each_model_once(t
     shutil.copytree(tmp_path / "b", tmp_path / "c")
     with np.load(tmp_path / "c" / "cads.npz") as z:
         fields = {k: z[k] for k in z.files}
-    fields["dfs"] = fields["dfs"] + 1.0
+    fields["dfs"], fields["centred_dfs"] = fields["dfs"] + 1.0, fields["centred_dfs"] + 1.0
     np.savez(tmp_path / "c" / "cads.npz", **fields)
     with pytest.raises(ValueError, match="another distance field"):
         SampleStore([tmp_path / "b", tmp_path / "c"])
@@ -295,6 +295,51 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert sum(f["n_positive"] for f in per_class.values()) == data["n_positive"]
     assert all((f["compat_ap"] is None) == (f["n_positive"] == 0) for f in per_class.values())
     assert any(line.split()[:1] == [name.split()[0]] for line in proc.stdout.splitlines() for name in per_class)
+
+
+def test_samples_give_the_cad_fields_the_pipeline_feeds_the_network(tiny_samples, tmp_path):
+    from scan2cad.core.cad_df import cad_to_df_grid
+    from scan2cad.core.datasets import Dataset
+    from scan2cad.core.pipeline import load_cad_model
+    from scan2cad.model.samples import iterate_samples
+
+    centred, as_filed = SampleStore(tiny_samples / "samples"), SampleStore(tiny_samples / "samples", cad_frame="file")
+    library = Dataset(tiny_samples / "data").library()
+    for c, key in enumerate(centred.keys):
+        model = load_cad_model(library.get(*key.split("_", 1)).path, *key.split("_", 1), cache_dir=tmp_path)
+        # The very field the pipeline computes (stored as float16), and the centre it puts at the origin.
+        assert np.allclose(centred.dfs[c], model.df, atol=0.01 * model.df.max())
+        assert np.allclose(centred.centres[c], 0, atol=1e-6) and not np.allclose(as_filed.centres[c], 0, atol=1e-3)
+        assert not np.allclose(as_filed.dfs[c], model.df, atol=0.1)
+    positives = np.flatnonzero(centred.label > 0)
+    for i in positives[::7]:
+        a, b = centred.sample(int(i)), as_filed.sample(int(i))
+        assert np.array_equal(a["scan"], b["scan"]) and np.allclose(a["scale"], b["scale"])
+        # The target sits on the model's surface in either frame: where its field is near zero.
+        for s, store in ((a, centred), (b, as_filed)):
+            peak = np.unravel_index(np.argmax(s["heatmap"]), s["heatmap"].shape)
+            assert s["cad"][peak] < 1.5
+        moved = cad_to_df_grid(centred.kp_cad[i][None])[0] - cad_to_df_grid(as_filed.kp_cad[i][None])[0]
+        assert np.allclose(moved, cad_to_df_grid(-as_filed.centres[int(centred.cad[i])][None])[0]
+                           - cad_to_df_grid(np.zeros((1, 3)))[0], atol=1e-4)
+    # Evaluation streams the same samples as training holds.
+    streamed = next(s for s in iterate_samples(tiny_samples / "samples", shuffle=False) if s["label"])
+    first = centred.sample(int(positives[0]))
+    assert np.array_equal(streamed["scan"], first["scan"]) and np.array_equal(streamed["cad"], first["cad"])
+    assert np.allclose(streamed["heatmap"], first["heatmap"], atol=1e-5) and np.allclose(streamed["scale"], first["scale"])
+    # A folder made before the centred fields were stored says so, and still reads in the file frame.
+    old = tmp_path / "old"
+    shutil.copytree(tiny_samples / "samples", old)
+    with np.load(old / "cads.npz") as z:
+        np.savez(old / "cads.npz", **{k: z[k] for k in z.files if k not in ("centred_dfs", "to_cad")})
+    with pytest.raises(ValueError, match="make it again"):
+        SampleStore(old)
+    assert len(SampleStore(old, cad_frame="file")) == len(centred)
+    # Validation samples cached beside a dataset that way are made again when asked for.
+    from scan2cad.model.evaluate import validation_samples
+
+    assert validation_samples(tiny_samples / "data", "train", cache=old) == old
+    assert len(SampleStore(old)) > 0
 
 
 def test_balanced_batches_hold_the_positives_asked_for_and_resume():
