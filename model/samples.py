@@ -406,8 +406,9 @@ class SampleStore:
                     bar.update(note=f"{held / 2 ** 30:.2f} GiB held")
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
-        kp_cad, scale = _into_frame(np.stack(to_cads)[self.cad], self.kp_cad.astype(np.float64), self.scale)
-        self.kp_cad, self.scale = kp_cad.astype(np.float32), scale.astype(np.float32)
+        # Kept in float64, as iterate_samples computes them, so both give the very same targets.
+        self.kp_cad, scale = _into_frame(np.stack(to_cads)[self.cad], self.kp_cad.astype(np.float64), self.scale)
+        self.scale = scale.astype(np.float32)
         self.held_bytes = held
         self._extents: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 

@@ -326,7 +326,7 @@ def test_samples_give_the_cad_fields_the_pipeline_feeds_the_network(tiny_samples
     streamed = next(s for s in iterate_samples(tiny_samples / "samples", shuffle=False) if s["label"])
     first = centred.sample(int(positives[0]))
     assert np.array_equal(streamed["scan"], first["scan"]) and np.array_equal(streamed["cad"], first["cad"])
-    assert np.allclose(streamed["heatmap"], first["heatmap"], atol=1e-5) and np.allclose(streamed["scale"], first["scale"])
+    assert np.array_equal(streamed["heatmap"], first["heatmap"]) and np.allclose(streamed["scale"], first["scale"])
     # A folder made before the centred fields were stored says so, and still reads in the file frame.
     old = tmp_path / "old"
     shutil.copytree(tiny_samples / "samples", old)
