@@ -46,15 +46,17 @@ extension: $(STAMP)
 # datasets from other CAD libraries (seeds 11 and 13: 286 more training models) and their
 # training samples (10 to 15 minutes each), and a second stage of 1000 steps on the training
 # samples of all three libraries at once, from the first stage's weights at half the learning
-# rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples). See
-# model/README.md for the figures of the shipped run.
+# rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples). Both
+# stages read the CAD models where their files leave them (--cad-frame file), as they were
+# trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/val_samples --split val
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples \
-		--out $(WEIGHTS_WORK)/run --config small --steps 7000 --positives 10 --stretch 0.25 --validate-every 1000
+		--out $(WEIGHTS_WORK)/run --config small --steps 7000 --positives 10 --stretch 0.25 --validate-every 1000 \
+		--cad-frame file
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data2 --scenes 60 --seed 11 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data2 --out $(WEIGHTS_WORK)/train_samples2 --split train
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data3 --scenes 60 --seed 13 --models-per-family 48 --no-vox
@@ -62,7 +64,7 @@ weights: $(STAMP)
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
 		--val $(WEIGHTS_WORK)/val_samples \
 		--out $(WEIGHTS_WORK)/run2 --config small --steps 1000 --lr 5e-4 --seed 1 --positives 10 --stretch 0.25 \
-		--validate-every 1000 --init $(WEIGHTS_WORK)/run/weights.pt
+		--validate-every 1000 --init $(WEIGHTS_WORK)/run/weights.pt --cad-frame file
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run2/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
