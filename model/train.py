@@ -19,8 +19,8 @@
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
-  (the default), or ``file``: where the files leave the models, as in the shipped weights'
-  first two stages (``make weights``).
+  (the default), or ``file``: where the files leave the models, as the shipped weights'
+  two stages were trained (``make weights``).
 """
 from __future__ import annotations
 
