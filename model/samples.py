@@ -22,7 +22,7 @@ several; :func:`iterate_samples` streams them back for evaluation.
 
 CAD frames: ``cads.npz`` holds each model's field twice, where its file leaves the model
 (``dfs``; the samples' CAD points and centres are in this frame) and in the frame the pipeline
-feeds the network (``centred_dfs``, with ``to_cad`` from ``core.meshes.cad_normaliser``: the
+feeds the network (``centred_dfs``, with ``to_cad``, from ``core.pipeline.load_cad_model``: the
 model centred on its box). Both readers give the pipeline's frame unless asked for
 ``cad_frame="file"``, the frame the shipped weights were trained in.
 """
@@ -43,7 +43,8 @@ from ..core.categories import benchmark_class
 from ..core.datasets import Dataset
 from ..core.fileio import atomic_output, write_json
 from ..core.geometry import symmetry_order, transform_points
-from ..core.meshes import MeshData, cad_box, cad_normaliser, load_cad_mesh
+from ..core.meshes import cad_box, load_cad_mesh
+from ..core.pipeline import load_cad_model
 from ..core.progress import Progress
 from ..core.scan_sdf import ScanSDF, load_dataset_scan_sdf
 
@@ -152,11 +153,15 @@ def _frame_of(cads: np.lib.npyio.NpzFile, folder: Path, cad_frame: str) -> tuple
     return cads["centred_dfs"], cads["to_cad"].astype(np.float64)
 
 
-def _into_frame(to_cad: np.ndarray, points: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CAD points (n, 3) and ground-truth scales (n, 3) of samples whose models are mapped
-    by ``to_cad`` (n, 4, 4): a model made smaller by the map is placed with a larger scale."""
-    moved = np.einsum("nij,nj->ni", to_cad[:, :3, :3], points) + to_cad[:, :3, 3]
-    return moved, scales / np.linalg.norm(to_cad[:, :3, :3], axis=1)
+def _map_points(to_cad: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n, 3) CAD points, each mapped by its own model's ``to_cad`` (n, 4, 4)."""
+    return np.einsum("nij,nj->ni", to_cad[:, :3, :3], points) + to_cad[:, :3, 3]
+
+
+def _map_scales(to_cad: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """(n, 3) ground-truth scales of models mapped by ``to_cad``: a model the map makes
+    smaller is placed with a larger scale."""
+    return scales / np.linalg.norm(to_cad[:, :3, :3], axis=1)
 
 
 def quantise(crop: np.ndarray, truncation: float) -> np.ndarray:
@@ -285,11 +290,10 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
         surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
         cads[key] = CadInfo(key, catid, sym_of.get(key, "__SYM_NONE"), centre, surface)
         dfs.append(cached_distance_field(path, cache_dir))
-        # The field exactly as the pipeline computes it (core.pipeline.load_cad_model).
-        to_cad = cad_normaliser(mesh.vertices)
-        in_cad = MeshData(transform_points(to_cad, mesh.vertices), mesh.faces)
-        centred_dfs.append(cached_distance_field(path, cache_dir, to_cad, cad_mesh=in_cad))
-        to_cads.append(to_cad)
+        # The field the pipeline feeds the network, from the pipeline's own loader.
+        in_cad = load_cad_model(path, catid, id_cad, cache_dir=cache_dir)
+        centred_dfs.append(in_cad.df)
+        to_cads.append(in_cad.to_cad)
     with atomic_output(out / "cads.npz", "wb") as f:
         np.savez_compressed(f, keys=np.array(pool), dfs=np.stack(dfs).astype(np.float16),
                             syms=np.array([cads[k].sym for k in pool]),
@@ -360,7 +364,7 @@ class SampleStore:
                 raise FileNotFoundError(f"{folder}: not a samples folder (no cads.npz); make one with 'scan2cad samples'")
             with np.load(folder / "cads.npz") as c:
                 fields, to_cad = _frame_of(c, folder, cad_frame)
-                centres_in_frame = _into_frame(to_cad, c["centres"].astype(np.float64), np.ones((len(to_cad), 3)))[0]
+                centres_in_frame = _map_points(to_cad, c["centres"].astype(np.float64))
                 for key, df, sym, centre, m in zip(c["keys"], fields, c["syms"], centres_in_frame, to_cad):
                     key = str(key)
                     if key in index:  # the same model in two folders (two sample sets of one dataset)
@@ -407,8 +411,9 @@ class SampleStore:
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
         # Kept in float64, as iterate_samples computes them, so both give the very same targets.
-        self.kp_cad, scale = _into_frame(np.stack(to_cads)[self.cad], self.kp_cad.astype(np.float64), self.scale)
-        self.scale = scale.astype(np.float32)
+        sample_to_cad = np.stack(to_cads)[self.cad]
+        self.kp_cad = _map_points(sample_to_cad, self.kp_cad.astype(np.float64))
+        self.scale = _map_scales(sample_to_cad, self.scale).astype(np.float32)
         self.held_bytes = held
         self._extents: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -451,7 +456,7 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
         keys = list(c["keys"])
         fields, to_cad = _frame_of(c, folder, cad_frame)
         dfs, syms = fields.astype(np.float32), list(c["syms"])
-        centres = _into_frame(to_cad, c["centres"].astype(np.float64), np.ones((len(keys), 3)))[0]
+        centres = _map_points(to_cad, c["centres"].astype(np.float64))
     index = {k: i for i, k in enumerate(keys)}
     shards = sorted(p for p in folder.glob("*.npz") if p.name != "cads.npz")
     rng = np.random.default_rng(seed)
@@ -472,9 +477,10 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
             c = index[str(d["cad_key"][i])]
             label = int(d["label"][i])
             sym = syms[c] if symmetric else "__SYM_NONE"
-            kp_cad, scale = _into_frame(to_cad[c][None], d["kp_cad"][i][None].astype(np.float64), d["scale"][i][None])
-            heat = (heatmap_target(kp_cad[0], sym, centres[c]) if label
+            kp_cad = _map_points(to_cad[c][None], d["kp_cad"][i][None].astype(np.float64))[0]
+            scale = _map_scales(to_cad[c][None], d["scale"][i][None])[0]
+            heat = (heatmap_target(kp_cad, sym, centres[c]) if label
                     else np.zeros((DF_DIM,) * 3, dtype=np.float32))
             yield {"scan": dequantise(d["crops"][i], float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
-                   "scale": np.nan_to_num(scale[0]).astype(np.float32), "label": label, "kind": int(d["kind"][i]),
+                   "scale": np.nan_to_num(scale).astype(np.float32), "label": label, "kind": int(d["kind"][i]),
                    "cad_key": keys[c]}
