@@ -322,6 +322,9 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
                                                          "CAD and scan surface on each other, multiplied) is at "
                                                          "least this, 0..1 (default: the pipeline's)")
     p.add_argument("--max-objects", type=int, help="place at most this many models, the best first")
+    p.add_argument("--min-compatibility", type=float,
+                   help="decode a (keypoint, model) pair only when the network's compatibility is at least this, "
+                        "0..1, besides passing the scene's Otsu threshold (default: the pipeline's)")
     p.add_argument("--align", action="append", metavar="NAME=VALUE",
                    help="override one of the pose optimisation's settings, e.g. scale_prior=10 (repeatable)")
     p.add_argument("--refine", action="append", metavar="NAME=VALUE",
@@ -337,6 +340,10 @@ def _with_acceptance(settings, args):
     for name in ("min_support", "min_confidence", "min_surface_fit", "max_objects"):
         if getattr(args, name) is not None:
             setattr(settings.prune, name, getattr(args, name))
+    if args.min_compatibility is not None:
+        if not 0 <= args.min_compatibility <= 1:
+            raise ValueError(f"--min-compatibility {args.min_compatibility}: give a compatibility between 0 and 1")
+        settings.min_compatibility = args.min_compatibility
     _with_options(settings.align, args.align, "--align")
     _with_options(settings.refine, args.refine, "--refine")
     _with_options(settings.prune, args.prune, "--prune")

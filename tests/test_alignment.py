@@ -629,8 +629,10 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
 
     args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
                                       "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0",
-                                      "--prune", "front_weight=0", "--prune", "suppression_radius=0.2"])
+                                      "--prune", "front_weight=0", "--prune", "suppression_radius=0.2",
+                                      "--min-compatibility", "0.35"])
     settings = _with_acceptance(PipelineSettings(), args)
+    assert settings.min_compatibility == 0.35 != PipelineSettings().min_compatibility
     assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
     assert settings.refine.iterations == 0
     assert (settings.prune.front_weight, settings.prune.suppression_radius) == (0.0, 0.2)
@@ -639,3 +641,6 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
                            "--align", "prior=5"], capture_output=True, text=True)
     assert proc.returncode == 2 and "--align 'prior=5'" in proc.stderr and "scale_prior" in proc.stderr
+    with pytest.raises(ValueError, match="between 0 and 1"):
+        _with_acceptance(PipelineSettings(), build_parser().parse_args(["bench", "--data", "D", "--out", "R",
+                                                                         "--min-compatibility", "50"]))
