@@ -42,7 +42,7 @@ def _cmd_synth(args) -> int:
 
     settings = SynthSettings(scenes=args.scenes, seed=args.seed, models_per_family=args.models_per_family,
                              frames=args.frames, kinds=args.kinds.split(",") if args.kinds else SynthSettings().kinds,
-                             max_objects=args.max_objects, write_vox=not args.no_vox)
+                             max_objects=args.max_objects, write_vox=not args.no_vox, scan_style=args.scan_style)
     out = make_dataset(args.out, settings, workers=args.workers, overwrite=args.overwrite)
     print(f"wrote {args.scenes} scenes to {out} (realism report: {out / 'realism.md'})")
     return 0
@@ -466,6 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kinds", help="comma-separated room kinds (office, meeting, living, bedroom, dining, bathroom)")
     p.add_argument("--max-objects", type=int, default=30, help="most annotated objects per room (default 30)")
     p.add_argument("--no-vox", action="store_true", help="do not write the fused SDF volumes (.vox)")
+    p.add_argument("--scan-style", choices=["sensor", "clean"], default="sensor",
+                   help="sensor: a simulated hand-held RGB-D scan fused into an SDF, noisy and with holes, as "
+                        "ScanNet's are (default); clean: the scene's own surfaces, as a finished reconstruction "
+                        "or a model set on a floor by hand")
     p.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace whatever is in --out")
     p.set_defaults(func=_cmd_synth)

@@ -6,8 +6,9 @@
     DIR/splits/{train,val,test}.txt
     DIR/library.json               every CAD model: family, style, symmetry, split, real size
     DIR/shapenet/<catid>/<id>/models/model_normalized.obj
-    DIR/scans/<id>/<id>_vh_clean_2.ply   the fused scan mesh (ScanNet frame: metres, +Z up)
-    DIR/scans/<id>/<id>.vox              the fused SDF (3 cm, 15 cm truncation, unknown = -0.15)
+    DIR/scans/<id>/<id>_vh_clean_2.ply   the scan mesh (ScanNet frame: metres, +Z up): fused from the
+                                         simulated sensor, or the scene's own surfaces (scan style clean)
+    DIR/scans/<id>/<id>.vox              its SDF (3 cm, 15 cm truncation, unknown = -0.15)
     DIR/scans/<id>/scene.json            that scene's annotation entry and realism figures
     DIR/realism.json, realism.md         how partial and noisy the scans are, by class
 
@@ -34,15 +35,20 @@ from ..core.annotations import AnnotatedModel, ScanAnnotation, derive_appearance
     annotations_to_json
 from ..core.categories import benchmark_class
 from ..core.fileio import write_json
+from ..core.fusion import VOXEL
 from ..core.geometry import Pose, Z_UP_TO_Y_UP, axis_angle_to_quat, matrix_to_quat, transform_points
-from ..core.meshes import cad_box
+from ..core.meshes import MeshData, cad_box
 from ..core.progress import Progress
+from ..core.scan_sdf import ScanSDF, scan_sdf_from_mesh
 from ..core.voxels import VoxelGrid, write_voxel_grid
 from .cad_library import FAMILIES, CadModel, make_model
 from .rooms import ROOM_KINDS, Room, make_room, shell_mesh
 from .scanning import Camera, SceneGeometry, scan_room
 
 SPLITS = ("train", "val", "test")
+# sensor: a simulated hand-held RGB-D scan, fused (noise, holes, drift), as ScanNet's scans are;
+# clean: the scene's own surfaces, as a finished reconstruction or a model set on a floor by hand is.
+SCAN_STYLES = ("sensor", "clean")
 
 
 @dataclass
@@ -55,6 +61,7 @@ class SynthSettings:
     max_objects: int = 30
     write_vox: bool = True
     image_width: int = 160
+    scan_style: str = "sensor"
 
     def check(self) -> None:
         if self.scenes < 1:
@@ -66,6 +73,8 @@ class SynthSettings:
         unknown = [k for k in self.kinds if k not in ROOM_KINDS]
         if unknown or not self.kinds:
             raise ValueError(f"unknown room kinds {unknown}; choose from {', '.join(ROOM_KINDS)}")
+        if self.scan_style not in SCAN_STYLES:
+            raise ValueError(f"unknown scan style {self.scan_style!r}; choose from {', '.join(SCAN_STYLES)}")
         if not 4 <= self.max_objects <= 60:
             raise ValueError(f"--max-objects must be between 4 and 60, got {self.max_objects}")
 
@@ -116,6 +125,22 @@ def scene_geometry(room: Room, rng) -> SceneGeometry:
         colours.append(rng.uniform(0.2, 0.9, 3))
     instance = np.concatenate([np.full(len(m.faces), i) for i, m in enumerate(meshes)])
     return SceneGeometry(trimesh.util.concatenate(meshes), instance, np.asarray(colours))
+
+
+def clean_scan(geometry: SceneGeometry) -> tuple[trimesh.Trimesh, ScanSDF]:
+    """The scene's surfaces as the scan mesh, coloured by instance, and its SDF as the pipeline
+    voxelises any scan mesh (observed from virtual viewpoints).
+
+    The faces are split to edges of at most a voxel, as dense as a reconstruction's at that
+    resolution, so that vertices and face centres sample the surface as a fused mesh's do."""
+    vertices, faces, source = trimesh.remesh.subdivide_to_size(geometry.mesh.vertices, geometry.mesh.faces,
+                                                               max_edge=VOXEL, return_index=True)
+    # Instances share no vertex, so each vertex takes the colour of its faces' instance.
+    instance = np.zeros(len(vertices), dtype=np.int64)
+    instance[faces.ravel()] = np.repeat(geometry.face_instance[source], 3)
+    colours = np.round(255 * geometry.colours[instance]).astype(np.uint8)
+    mesh = trimesh.Trimesh(vertices, faces, vertex_colors=colours, process=False)
+    return mesh, scan_sdf_from_mesh(MeshData(np.asarray(mesh.vertices), np.asarray(mesh.faces)))
 
 
 # --------------------------------------------------------------------------- annotation
@@ -193,7 +218,13 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
                      max_objects=s.max_objects)
     geometry = scene_geometry(room, rng)
     camera = Camera(width=s.image_width, height=s.image_width * 3 // 4)
-    volume, scan, n_frames = scan_room(geometry, room, rng, s.frames, camera)
+    if s.scan_style == "clean":
+        scan, sdf = clean_scan(geometry)
+        grid, known, n_frames = sdf.to_voxel_grid(), sdf.known, 0
+    else:
+        volume, scan, n_frames = scan_room(geometry, room, rng, s.frames, camera)
+        grid = VoxelGrid(volume.release_sdf(), volume.voxel, volume.grid2world())
+        known = volume.weight > 0
     models, figures = annotate_scene(room, scan, rng)
 
     # As in the release, annotations live in a world frame: the scan turned about its up
@@ -207,8 +238,7 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
                  for p, center, half, kp_scan, kp_cad in models]
     annotation = ScanAnnotation(id_scan, to_world, annotated,
                                 id_alignment=hashlib.md5(f"{s.seed}/{index}".encode()).hexdigest()[:24])
-    known = volume.weight > 0
-    realism = {"id_scan": id_scan, "kind": room.kind, "split": split, "objects": figures,
+    realism = {"id_scan": id_scan, "kind": room.kind, "split": split, "scan_style": s.scan_style, "objects": figures,
                "accuracy": scan_accuracy(scan, geometry, rng), "unknown_share": float(1 - known.mean()),
                "frames": n_frames, "room_m": [float(v) for v in room.bounds[1]] + [float(room.height)],
                "scan_vertices": int(len(scan.vertices)), "clutter": len(room.clutter)}
@@ -220,7 +250,7 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
     tmp.mkdir(parents=True)
     scan.export(tmp / f"{id_scan}_vh_clean_2.ply", encoding="binary")
     if s.write_vox:
-        write_voxel_grid(tmp / f"{id_scan}.vox", VoxelGrid(volume.release_sdf(), volume.voxel, volume.grid2world()))
+        write_voxel_grid(tmp / f"{id_scan}.vox", grid)
     write_json(tmp / "scene.json", {"annotation": annotations_to_json([annotation])[0], "realism": realism}, indent=1)
     if final.exists():
         shutil.rmtree(final)
@@ -261,6 +291,7 @@ def make_dataset(out: str | Path, settings: SynthSettings, workers: int | None =
         previous = json.loads(marker.read_text()) if marker.is_file() else None
         if previous is None:  # never delete what this command did not make, --overwrite or not
             raise ValueError(f"{out} is not empty and is not a dataset this command made; choose another folder")
+        previous.setdefault("scan_style", "sensor")  # datasets from before the setting were all sensor scans
         if overwrite:
             shutil.rmtree(out)
         elif previous != params:

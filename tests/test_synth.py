@@ -1,5 +1,6 @@
 """The synthetic data: CAD library, rooms, scanning, and the dataset in the real formats."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ import trimesh
 
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
+from scan2cad.core.fileio import write_json
 from scan2cad.core.geometry import SYM_NONE, SYM_ROTATE_UP_2, SYM_ROTATE_UP_4, SYM_ROTATE_UP_INF, transform_points
 from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh
 from scan2cad.core.results import PredictionRow
@@ -225,3 +227,30 @@ def test_bad_arguments_are_refused_clearly(tmp_path):
                            "--overwrite"], capture_output=True, text=True)
     assert proc.returncode == 2 and "not a dataset this command made" in proc.stderr
     assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
+
+
+def test_clean_scans_are_the_whole_scene_and_go_through_the_same_readers(tmp_path, tiny):
+    out = tmp_path / "clean"
+    make_dataset(out, SynthSettings(**{**TINY, "scan_style": "clean"}), workers=1, progress=False)
+    realism = json.loads((out / "realism.json").read_text())
+    # Every object is seen whole, and a clean scan's vertices lie on the true surfaces.
+    assert realism["summary"]["completeness_mean"] > 0.98
+    assert all(o["annotated"] for scene in realism["scenes"] for o in scene["objects"])
+    assert realism["summary"]["accuracy_median_cm"] < 1.0
+    data = Dataset(out)
+    for id_scan, scan in data.annotations().items():
+        mesh = load_scan_mesh(data.scan_mesh_path(id_scan))
+        assert mesh.colors is not None and len(mesh.vertices) > 1000
+        assert np.max(np.linalg.norm(np.diff(mesh.vertices[mesh.faces], axis=1, append=mesh.vertices[mesh.faces][:, :1]),
+                                     axis=2)) <= 0.03 + 1e-9  # as dense as a 3 cm reconstruction
+        grid = read_voxel_grid(out / "scans" / id_scan / f"{id_scan}.vox")
+        assert 0.02 < np.mean(grid.data == -0.15) < 0.95  # inside walls and furniture stays unseen
+        assert len(scan.models) >= len(Dataset(tiny).annotations()[id_scan].models)  # the same rooms, all of them seen
+    # A dataset made before the setting existed (no scan_style in synth.json) resumes as sensor scans.
+    marker = json.loads((tiny / "synth.json").read_text())
+    old = tmp_path / "old"
+    shutil.copytree(tiny, old)
+    write_json(old / "synth.json", {k: v for k, v in marker.items() if k != "scan_style"}, indent=1)
+    make_dataset(old, SynthSettings(**TINY), workers=1, progress=False)
+    with pytest.raises(ValueError, match="unknown scan style"):
+        make_dataset(tmp_path / "x", SynthSettings(scan_style="perfect"))
