@@ -38,7 +38,7 @@ PLATFORMS ?= linux-x64
 extension: $(STAMP)
 	$(BIN)/scan2cad extension --out dist $(foreach p,$(PLATFORMS),--platform $(p))
 
-# The shipped network weights (model/weights/), from nothing, in about 2 to 2.5 hours on 2
+# The shipped network weights (model/weights/), from nothing, in about 2.5 to 3 hours on 2
 # cores: a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
 # and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), a
 # training run of 7000 steps with stretched CAD copies (0.60 s a step alone on the 2026-12-17
@@ -46,9 +46,13 @@ extension: $(STAMP)
 # datasets from other CAD libraries (seeds 11 and 13: 286 more training models) and their
 # training samples (10 to 15 minutes each), and a second stage of 1000 steps on the training
 # samples of all three libraries at once, from the first stage's weights at half the learning
-# rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples). Both
-# stages read the CAD models where their files leave them (--cad-frame file), as they were
-# trained. See model/README.md for the figures of the shipped run.
+# rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples), then a
+# 40-scene dataset of clean scans (seed 23: the scenes' own surfaces, no sensor) and its training
+# samples (14 and 11 minutes on 2026-12-19, sharing the machine), and a third stage of 1000 steps
+# on the training samples of all four, from the second stage's weights, with the CAD fields
+# centred as the pipeline feeds them (15 minutes with loading the samples, 0.64 s a step). The
+# first two stages read the CAD models where their files leave them (--cad-frame file), as they
+# were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
@@ -65,9 +69,17 @@ weights: $(STAMP)
 		--val $(WEIGHTS_WORK)/val_samples \
 		--out $(WEIGHTS_WORK)/run2 --config small --steps 1000 --lr 5e-4 --seed 1 --positives 10 --stretch 0.25 \
 		--validate-every 1000 --init $(WEIGHTS_WORK)/run/weights.pt --cad-frame file
-	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run2/weights.pt model/weights/scan2cad_small.pt
+	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data_clean --scenes 40 --seed 23 --models-per-family 48 --no-vox \
+		--scan-style clean
+	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data_clean --out $(WEIGHTS_WORK)/train_samples_clean --split train
+	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
+		$(WEIGHTS_WORK)/train_samples_clean --val $(WEIGHTS_WORK)/val_samples \
+		--out $(WEIGHTS_WORK)/run4 --config small --steps 1000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
+		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt
+	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run4/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
+	cp $(WEIGHTS_WORK)/run4/curves.png model/weights/training_curves_stage3.png
 
 clean:
 	rm -rf out dist build .pytest_cache
