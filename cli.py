@@ -99,7 +99,7 @@ def _cmd_bench_stages(args) -> int:
 def _cad_frame_argument(p) -> None:
     p.add_argument("--cad-frame", default="centred", choices=["centred", "file"],
                    help="CAD fields centred on each model's box, as the pipeline feeds them (default), or where the "
-                        "files leave the models (as the shipped weights were trained)")
+                        "files leave the models (as the shipped weights' first two training stages were trained)")
 
 
 def _cmd_train(args) -> int:

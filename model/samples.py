@@ -24,7 +24,7 @@ CAD frames: ``cads.npz`` holds each model's field twice, where its file leaves t
 (``dfs``; the samples' CAD points and centres are in this frame) and in the frame the pipeline
 feeds the network (``centred_dfs``, with ``to_cad``, from ``core.pipeline.load_cad_model``: the
 model centred on its box). Both readers give the pipeline's frame unless asked for
-``cad_frame="file"``, the frame the shipped weights were trained in.
+``cad_frame="file"``, the frame of the shipped weights' first two training stages.
 """
 from __future__ import annotations
 

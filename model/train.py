@@ -20,7 +20,7 @@
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
   (the default), or ``file``: where the files leave the models, as the shipped weights'
-  two stages were trained (``make weights``).
+  first two stages were trained (``make weights``; the third reads them centred).
 """
 from __future__ import annotations
 
