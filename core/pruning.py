@@ -10,7 +10,8 @@ the scan's SDF grid:
   floating in observed free space scores up to the truncation squared. The confidence is
   1 - sqrt(misfit) / truncation, in [0, 1].
 Candidates of all models are then ranked, and a candidate whose box centre is within
-``suppression_radius`` (0.3 m) of a higher-ranked one is dropped.
+``suppression_radius`` (0.3 m) of a higher-ranked one is dropped (the paper's greedy
+choice; here followed by swaps that raise the kept set's summed rank, :func:`select`).
 
 The paper ranks by confidence alone. Here the rank is a two-sided surface fit, as a
 registration's fitness is: the share of the CAD surface that lies on the observed scan
@@ -58,6 +59,7 @@ class PruneSettings:
     min_surface_fit: float = 0.1       # candidates whose surface fit is below it are dropped
     max_objects: int | None = None     # keep at most this many (best first)
     front_weight: float = 0.05         # rank factor exp(front_weight * open share in front); 0: off
+    swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
 
 
 @dataclass
@@ -225,6 +227,75 @@ def suppress(centres: np.ndarray, order: np.ndarray, radius: float, groups: list
     return kept
 
 
+def select(centres: np.ndarray, order: np.ndarray, ranks: np.ndarray, radius: float, groups: list | None = None,
+           caps: list[int | None] | None = None, max_passes: int = 5) -> list[int]:
+    """:func:`suppress`'s greedy choice, then swaps that raise the summed rank of the kept set;
+    best first.
+
+    Greedy is wrong where one good-looking candidate blocks two right ones: a model placed on
+    the other of two objects of its class uses up its cap (its appearances) and suppresses
+    that object's own model there, and both objects end up with one placement. A swap puts a
+    left-out candidate in, takes out the kept ones it conflicts with (those within ``radius``
+    and, when its group is full, the weakest of its group) and fills again, greedily, with
+    what that freed; it is kept when the kept set's summed rank rises, so passes end."""
+    order = [int(i) for i in order]
+    kept = suppress(centres, order, radius, groups, caps)
+    if len(order) < 2:
+        return kept
+    from scipy.spatial import cKDTree
+
+    position = {i: p for p, i in enumerate(order)}            # rank order, best first
+    near = cKDTree(np.asarray(centres)[order]).query_ball_point(np.asarray(centres)[order], r=radius * (1 - 1e-9))
+    neighbours = {i: [order[q] for q in near[position[i]] if order[q] != i] for i in order}
+    group_of = {i: (groups[i] if groups is not None else None) for i in order}
+    cap_of = {i: (caps[i] if caps is not None else None) for i in order}
+    members: dict = {}
+    for i in order:
+        members.setdefault(group_of[i], []).append(i)
+
+    kept_set = set(kept)
+    used: dict = {}
+    for i in kept:
+        used[group_of[i]] = used.get(group_of[i], 0) + 1
+
+    def fits_in(i: int, chosen: set, counts: dict) -> bool:
+        cap = cap_of[i]
+        return ((cap is None or counts.get(group_of[i], 0) < cap)
+                and not any(j in chosen for j in neighbours[i]))
+
+    for _ in range(max_passes):
+        improved = False
+        for c in order:
+            if c in kept_set:
+                continue
+            out = {j for j in neighbours[c] if j in kept_set}
+            counts = dict(used)
+            for j in out:
+                counts[group_of[j]] -= 1
+            cap = cap_of[c]
+            if cap is not None and cap <= 0:
+                continue
+            if cap is not None and counts.get(group_of[c], 0) >= cap:
+                weakest = max((j for j in members[group_of[c]] if j in kept_set and j not in out), key=position.get)
+                out.add(weakest)
+                counts[group_of[weakest]] -= 1
+            chosen = (kept_set - out) | {c}
+            counts[group_of[c]] = counts.get(group_of[c], 0) + 1
+            gain = ranks[c] - sum(ranks[j] for j in out)
+            # Only what a removed candidate blocked can come in now (the kept set was full).
+            freed = {x for j in out for x in neighbours[j]} | {x for j in out for x in members[group_of[j]]}
+            for x in sorted(freed - chosen, key=position.get):
+                if fits_in(x, chosen, counts):
+                    chosen.add(x)
+                    counts[group_of[x]] = counts.get(group_of[x], 0) + 1
+                    gain += ranks[x]
+            if gain > 1e-12 * max(1.0, abs(ranks[c])):
+                kept_set, used, improved = chosen, counts, True
+        if not improved:
+            break
+    return sorted(kept_set, key=position.get)
+
+
 def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: list[np.ndarray],
           boxes: list[tuple[np.ndarray, np.ndarray]], dfs: list[np.ndarray],
           settings: PruneSettings = PruneSettings(), caps: list[int | None] | None = None,
@@ -257,8 +328,8 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     matrices, centre, _ = _candidate_boxes(boxes, poses, models)
     centres = _posed(matrices, centre[:, None])[:, 0]
-    kept = suppress(centres, order, settings.suppression_radius, list(models),
-                    [caps[m] for m in models] if caps is not None else None)
+    kept = select(centres, order, rank, settings.suppression_radius, list(models),
+                  [caps[m] for m in models] if caps is not None else None, settings.swap_passes)
     if settings.max_objects is not None:
         kept = kept[:settings.max_objects]
     return kept, fits

@@ -19,7 +19,7 @@ from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angl
 from scan2cad.core.meshes import MeshData, cad_box, load_cad_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
-                                  front_openness, prune)
+                                  front_openness, prune, select, suppress)
 from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
@@ -217,6 +217,25 @@ def test_pruning_uses_observed_space_ranks_suppresses_and_caps():
     for supports, order in (([1, 9], [1, 0]), ([9, 1], [0, 1])):
         kept, _ = prune(scan, [on_floor, beside], [0, 0], [surface], [box], [df], supports=supports)
         assert kept == order
+
+
+def test_selection_swaps_a_model_off_the_wrong_object_of_its_class():
+    """Two monitors, A at x = 0 and B at x = 1 m, each model allowed once. A's model fits best
+    on B: greedy keeps it there, which suppresses B's own model on B and uses up A's model, so
+    one monitor of two is placed. The swap gives each object its own model."""
+    centres = np.array([[1.0, 0, 0], [1.05, 0, 0], [0.0, 0, 0], [0.02, 0, 0]])
+    models, caps = [0, 1, 0, 1], [1, 1, 1, 1]   # candidate 3: B's model on A, weak
+    ranks = np.array([1.0, 0.9, 0.8, 0.1])
+    order = np.argsort(-ranks)
+    assert suppress(centres, order, 0.3, models, caps) == [0, 3]
+    assert select(centres, order, ranks, 0.3, models, caps) == [1, 2]
+    # Where the best candidate is worth more than what it blocks, it stays.
+    ranks = np.array([1.0, 0.5, 0.4, 0.1])
+    assert select(centres, np.argsort(-ranks), ranks, 0.3, models, caps) == [0, 3]
+    # No caps, no groups: only the radius decides; a swap that frees nothing better is no swap.
+    ranks = np.array([1.0, 0.9, 0.8, 0.1])
+    assert select(centres, np.argsort(-ranks), ranks, 0.3) == [0, 2]
+    assert select(centres[:1], [0], ranks[:1], 0.3) == [0] and select(centres, [], ranks, 0.3) == []
 
 
 def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch):
