@@ -26,15 +26,16 @@ confidence times support placed 24 (67 and 70 with true correspondences). Candid
 whose surface fit is below ``min_surface_fit`` (0.1) are not placed, against the clutter
 of an unconstrained CAD set.
 
-The rank is also weighed, lightly, by how open the space in front of the posed model is
+The rank is also weighed by how open the space in front of the posed model is
 (:func:`front_openness`): ShapeNet models face -Z, and furniture faces into the room, where
 the scanner went (for a scan mesh: the virtual viewpoints that stand in for it,
 :mod:`.scan_sdf`), so the slab in front of a cabinet, shelf, sofa or monitor is mostly
 observed free space and the slab behind it mostly wall or unknown. On the benchmark rooms
 the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs (chairs
-pushed in at a desk face the desk). The weight is small (``front_weight``, 5 % at most) because
-it is a tie-break: a thin monitor or shelf fits the scan about as well turned 180 degrees
-about the vertical, and its heatmaps do not tell the two apart either (docs/BENCHMARKS.md).
+pushed in at a desk face the desk). A thin monitor or shelf fits the scan about as well
+turned 180 degrees about the vertical, and its heatmaps do not tell the two apart either,
+so the open front weighs in: ``front_weight`` 0.3 raises a rank by 35 % at most (chosen on
+the benchmark and seed-7 rooms with the swaps of :func:`select`, docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -58,7 +59,7 @@ class PruneSettings:
     min_support: int = 0               # candidates explaining fewer correspondences are dropped
     min_surface_fit: float = 0.1       # candidates whose surface fit is below it are dropped
     max_objects: int | None = None     # keep at most this many (best first)
-    front_weight: float = 0.05         # rank factor exp(front_weight * open share in front); 0: off
+    front_weight: float = 0.3          # rank factor exp(front_weight * open share in front); 0: off
     swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
 
 

@@ -306,9 +306,12 @@ def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first()
     assert kept == [1] and fits[1].front_openness > 0.99
     kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], PruneSettings(front_weight=0.0))
     assert kept == [0]
-    # It stays a tie-break: more heatmap support outweighs it.
-    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], supports=[4, 3])
+    # It weighs less than a clear lead in heatmap support (sqrt(9 / 4) = 1.5 against exp(0.3)),
+    # more than a slight one.
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], supports=[9, 4])
     assert kept == [0]
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], supports=[4, 3])
+    assert kept == [1]
 
 
 @pytest.fixture(scope="module")
