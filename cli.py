@@ -233,10 +233,14 @@ def _with_options(settings, options: list[str] | None, flag: str):
     from dataclasses import fields
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
+    lists = {f.name for f in fields(settings) if f.type == "tuple[str, ...]"}   # comma-separated; empty: none
     for option in options or []:
         name, _, value = option.partition("=")
+        if name in lists:
+            setattr(settings, name, tuple(v.strip() for v in value.split(",") if v.strip()))
+            continue
         if name not in numeric or not value:
-            raise ValueError(f"{flag} {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
+            raise ValueError(f"{flag} {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(set(numeric) | lists))}")
         setattr(settings, name, (int if numeric[name] in ("int", int) else float)(value))
     return settings
 
@@ -332,7 +336,9 @@ def _acceptance_arguments(p: argparse.ArgumentParser) -> None:
                         "the heatmap poses as they are (repeatable)")
     p.add_argument("--prune", action="append", metavar="NAME=VALUE",
                    help="override one of pruning's settings, e.g. front_weight=0 to rank without the open "
-                        "space in front of each model, or suppression_radius=0.2 (repeatable)")
+                        "space in front of each model, front_exempt= to weigh it for chairs too (a comma-separated "
+                        "list of synsets), swap_passes=0 for the greedy choice alone, or suppression_radius=0.2 "
+                        "(repeatable)")
 
 
 def _with_acceptance(settings, args):

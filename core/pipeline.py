@@ -197,7 +197,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
 
     kept, fits = prune(scan, [p.matrix() for p in poses], models, surfaces, [(c.center, c.bbox) for c in cads],
                        [c.df for c in cads], settings.prune, caps=[c.max_count for c in cads],
-                       supports=[c.support for c in candidates])
+                       supports=[c.support for c in candidates], catids=[c.catid for c in cads])
     alignments = []
     for i in kept:
         c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]

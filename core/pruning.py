@@ -60,6 +60,8 @@ class PruneSettings:
     min_surface_fit: float = 0.1       # candidates whose surface fit is below it are dropped
     max_objects: int | None = None     # keep at most this many (best first)
     front_weight: float = 0.3          # rank factor exp(front_weight * open share in front); 0: off
+    # Synsets whose front does not face the open room: chairs are pushed in at a desk or a table.
+    front_exempt: tuple[str, ...] = ("03001627",)
     swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
 
 
@@ -300,14 +302,15 @@ def select(centres: np.ndarray, order: np.ndarray, ranks: np.ndarray, radius: fl
 def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: list[np.ndarray],
           boxes: list[tuple[np.ndarray, np.ndarray]], dfs: list[np.ndarray],
           settings: PruneSettings = PruneSettings(), caps: list[int | None] | None = None,
-          supports: list[int] | None = None) -> tuple[list[int], list[Fit]]:
+          supports: list[int] | None = None, catids: list[str] | None = None) -> tuple[list[int], list[Fit]]:
     """Which candidates survive, best first, and every candidate's :class:`Fit`.
 
     Candidate i is the 4x4 CAD -> scan matrix ``poses[i]`` of model ``models[i]``; per model m,
     ``surfaces[m]`` are its surface points, ``boxes[m]`` its box (centre, half extents; raw CAD
     frame), ``dfs[m]`` its 32^3 distance field and ``caps[m]`` how many of its candidates may be
     kept at most (None: no limit). ``supports[i]``: how many correspondences candidate i
-    explains (None: 1 each), which weighs its rank and meets ``settings.min_support``."""
+    explains (None: 1 each), which weighs its rank and meets ``settings.min_support``;
+    ``catids[m]``: model m's synset, whose front weighs nothing if in ``settings.front_exempt``."""
     if not len(poses):
         return [], []
     fits = fits_in_scan(scan, surfaces, poses, models, settings.fit_distance)
@@ -323,9 +326,10 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     for i, share in zip(ok, front_openness(scan, boxes, [poses[i] for i in ok], [models[i] for i in ok])):
         fits[i].front_openness = float(share)
     # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
-    # models, true correspondences are decisive) and, as a tie-break, by the open space in front.
+    # models, true correspondences are decisive) and by the open space in front.
+    facing = np.array([catids is None or catids[m] not in settings.front_exempt for m in models], dtype=float)
     rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
-            * np.exp(settings.front_weight * np.array([f.front_openness for f in fits])))
+            * np.exp(settings.front_weight * facing * np.array([f.front_openness for f in fits])))
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     matrices, centre, _ = _candidate_boxes(boxes, poses, models)
     centres = _posed(matrices, centre[:, None])[:, 0]

@@ -312,6 +312,11 @@ def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first()
     assert kept == [0]
     kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], supports=[4, 3])
     assert kept == [1]
+    # A display's front counts; a chair's does not (pushed in at a desk, it faces the desk).
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], catids=["03211117"])
+    assert kept == [1]
+    kept, _ = prune(scan, ordered, [0, 0], [surface], [box], [df], catids=["03001627"])
+    assert kept == [0]
 
 
 @pytest.fixture(scope="module")
@@ -652,12 +657,13 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
                                       "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0",
                                       "--prune", "front_weight=0", "--prune", "suppression_radius=0.2",
-                                      "--min-compatibility", "0.35"])
+                                      "--prune", "front_exempt=", "--min-compatibility", "0.35"])
     settings = _with_acceptance(PipelineSettings(), args)
     assert settings.min_compatibility == 0.35 != PipelineSettings().min_compatibility
     assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
     assert settings.refine.iterations == 0
     assert (settings.prune.front_weight, settings.prune.suppression_radius) == (0.0, 0.2)
+    assert settings.prune.front_exempt == () != PruneSettings().front_exempt   # a list option, emptied
     assert PipelineSettings().prune.front_weight == PruneSettings().front_weight > 0
     assert PipelineSettings().align.scale_prior == AlignSettings().scale_prior  # the defaults stay untouched
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
