@@ -31,8 +31,9 @@ The rank is also weighed by how open the space in front of the posed model is
 the scanner went (for a scan mesh: the virtual viewpoints that stand in for it,
 :mod:`.scan_sdf`), so the slab in front of a cabinet, shelf, sofa or monitor is mostly
 observed free space and the slab behind it mostly wall or unknown. On the benchmark rooms
-the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs (chairs
-pushed in at a desk face the desk). A thin monitor or shelf fits the scan about as well
+the CAD's -Z side was the more open one for 121 of 149 objects outside the chairs; chairs,
+pushed in at a desk, face the desk (29 of 38 the other way), so their fronts weigh nothing
+(``front_exempt``). A thin monitor or shelf fits the scan about as well
 turned 180 degrees about the vertical, and its heatmaps do not tell the two apart either,
 so the open front weighs in: ``front_weight`` 0.3 raises a rank by 35 % at most (chosen on
 the benchmark and seed-7 rooms with the swaps of :func:`select`, docs/BENCHMARKS.md).
