@@ -238,7 +238,7 @@ def select(centres: np.ndarray, order: np.ndarray, ranks: np.ndarray, radius: fl
 
     Greedy is wrong where one good-looking candidate blocks two right ones: a model placed on
     the other of two objects of its class uses up its cap (its appearances) and suppresses
-    that object's own model there, and both objects end up with one placement. A swap puts a
+    that object's own model there, so the two objects get one placement between them. A swap puts a
     left-out candidate in, takes out the kept ones it conflicts with (those within ``radius``
     and, when its group is full, the weakest of its group) and fills again, greedily, with
     what that freed; it is kept when the kept set's summed rank rises, so passes end."""
