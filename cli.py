@@ -233,7 +233,7 @@ def _with_options(settings, options: list[str] | None, flag: str):
     from dataclasses import fields
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
-    lists = {f.name for f in fields(settings) if f.type == "tuple[str, ...]"}   # comma-separated; empty: none
+    lists = {f.name for f in fields(settings) if f.type in ("tuple[str, ...]", tuple[str, ...])}  # a,b; empty: none
     for option in options or []:
         name, _, value = option.partition("=")
         if name in lists:

@@ -46,6 +46,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
+from .categories import catid_for_name
 from .geometry import affine_inverse
 from .scan_sdf import ScanSDF
 
@@ -62,7 +63,7 @@ class PruneSettings:
     max_objects: int | None = None     # keep at most this many (best first)
     front_weight: float = 0.3          # rank factor exp(front_weight * open share in front); 0: off
     # Synsets whose front does not face the open room: chairs are pushed in at a desk or a table.
-    front_exempt: tuple[str, ...] = ("03001627",)
+    front_exempt: tuple[str, ...] = (catid_for_name("chair"),)
     swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
 
 
@@ -272,13 +273,13 @@ def select(centres: np.ndarray, order: np.ndarray, ranks: np.ndarray, radius: fl
         for c in order:
             if c in kept_set:
                 continue
+            cap = cap_of[c]
+            if cap is not None and cap <= 0:
+                continue
             out = {j for j in neighbours[c] if j in kept_set}
             counts = dict(used)
             for j in out:
                 counts[group_of[j]] -= 1
-            cap = cap_of[c]
-            if cap is not None and cap <= 0:
-                continue
             if cap is not None and counts.get(group_of[c], 0) >= cap:
                 weakest = max((j for j in members[group_of[c]] if j in kept_set and j not in out), key=position.get)
                 out.add(weakest)
