@@ -294,7 +294,7 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
     done = StageClock(STAGES, progress, cancel)
     seconds = done.seconds
 
-    scan, scan_path = prepare_scan(scan, units, up)
+    scan, scan_path, file_to_scan = prepare_scan(scan, units, up)
     done("voxelize")
 
     scan_kp = harris_keypoints(scan, settings.keypoints).positions
@@ -351,4 +351,4 @@ def align_scene_fpfh(scan: ScanSDF | str | Path, cads: list[CadModel], settings:
     info = {"method": "fpfh", "seconds": seconds, "keypoints": int(len(scan_kp)), "cad_models": len(cads),
             "pairs_kept": int(sum(len(p) for p in model_pairs)), "pairs_tested": int(len(scan_kp) * len(cads)),
             "scan_voxels": list(scan.shape)}
-    return AlignmentResult(id_scan, alignments, scan_path, info)
+    return AlignmentResult(id_scan, alignments, scan_path, info, file_to_scan)

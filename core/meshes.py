@@ -101,7 +101,7 @@ def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units
     if up is not None and up not in UP_AXES:
         raise ValueError(f"unknown up axis {up!r}: use one of {', '.join(UP_AXES)}")
     mesh = load_mesh(path)
-    if (up or ("y" if suffix in GLTF_SUFFIXES else "z")) == "y":
+    if _scan_file_up(suffix, up) == "y":
         mesh.vertices = mesh.vertices @ Z_UP_TO_Y_UP[:3, :3]  # inverse of the +Z-up to +Y-up rotation
     mesh.vertices *= UNITS[units]
     problem = scan_size_problem(mesh.vertices)
@@ -111,6 +111,20 @@ def load_scan_mesh(path: str | Path, units: str = "m", unit_hint: str = "--units
             message += f" (convert it, or give its unit: {unit_hint.format(unit=unit)})"
         raise FormatError(path, "vertices", message)
     return mesh
+
+
+def _scan_file_up(suffix: str, up: str | None) -> str:
+    return up or ("y" if suffix in GLTF_SUFFIXES else "z")
+
+
+def scan_file_to_scan(path: str | Path, units: str = "m", up: str | None = None) -> np.ndarray:
+    """4x4 from a scan mesh file's numbers to the scan coordinates :func:`load_scan_mesh` gives
+    (metres, +Z up); results are in those, and this maps them back to the file's frame."""
+    M = np.eye(4)
+    if _scan_file_up(Path(path).suffix.lower(), up) == "y":
+        M[:3, :3] = Z_UP_TO_Y_UP[:3, :3].T
+    M[:3, :3] *= UNITS[units]
+    return M
 
 
 def load_cad_mesh(path: str | Path) -> MeshData:

@@ -25,7 +25,7 @@ from .alignment import AlignSettings, ModelCorrespondences, align_models
 from .cad_df import cached_distance_field
 from .geometry import SYM_NONE, Pose, affine_inverse, transform_points
 from .keypoints import HarrisSettings, harris_keypoints
-from .meshes import MeshData, cad_box, cad_normaliser, load_cad_mesh
+from .meshes import SCAN_SUFFIXES, MeshData, cad_box, cad_normaliser, load_cad_mesh, scan_file_to_scan
 from .pruning import PruneSettings, cad_surface_points, prune
 from .refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from .results import Alignment, AlignmentResult
@@ -136,16 +136,20 @@ class StageClock:
             raise Cancelled(f"cancelled after {stage}")
 
 
-def prepare_scan(scan: ScanSDF | str | Path, units: str = "m", up: str | None = None) -> tuple[ScanSDF, str]:
-    """The scan as an SDF (voxelising a mesh, reading a ``.vox``) and its path; an error for a
-    scan with no observed surface."""
+def prepare_scan(scan: ScanSDF | str | Path, units: str = "m", up: str | None = None) -> tuple[ScanSDF, str, np.ndarray]:
+    """The scan as an SDF (voxelising a mesh, reading a ``.vox``), its path and the 4x4 from its
+    file's numbers to the scan coordinates (metres, +Z up; a ``.vox`` is in them already); an
+    error for a scan with no observed surface."""
     scan_path = "" if isinstance(scan, ScanSDF) else str(scan)
+    file_to_scan = np.eye(4)
     if not isinstance(scan, ScanSDF):
         scan = load_scan_sdf(scan, units=units, up=up)
+        if Path(scan_path).suffix.lower() in SCAN_SUFFIXES:
+            file_to_scan = scan_file_to_scan(scan_path, units, up)
     observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
     if observed == 0:
         raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
-    return scan, scan_path
+    return scan, scan_path, file_to_scan
 
 
 def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: CorrespondencePredictor,
@@ -162,7 +166,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     done = StageClock(STAGES, progress, cancel)
     seconds = done.seconds
 
-    scan, scan_path = prepare_scan(scan, settings.scan_units, settings.scan_up)
+    scan, scan_path, file_to_scan = prepare_scan(scan, settings.scan_units, settings.scan_up)
     done("voxelize")
 
     keypoints = harris_keypoints(scan, settings.keypoints).positions
@@ -212,4 +216,4 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
     info = {"seconds": seconds, "keypoints": int(len(keypoints)), "pairs_kept": int(len(pairs)),
             "pairs_tested": int(len(keypoints) * len(cads)), "compatibility_threshold": float(pred.threshold),
             "candidates": len(candidates), "cad_models": len(cads), "scan_voxels": list(scan.shape)}
-    return AlignmentResult(id_scan, alignments, scan_path, info)
+    return AlignmentResult(id_scan, alignments, scan_path, info, file_to_scan)

@@ -77,10 +77,14 @@ class PredictionRow:
 
 @dataclass
 class AlignmentResult:
+    """Alignments in scan coordinates: metres, +Z up. ``file_to_scan`` maps the scan file's own
+    numbers (a mesh in centimetres, or +Y up) into them, so its inverse takes a pose back."""
+
     id_scan: str
     alignments: list[Alignment]
     scan_path: str = ""
     info: dict = field(default_factory=dict)
+    file_to_scan: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 # --------------------------------------------------------------------------- CSV
@@ -140,6 +144,8 @@ def write_result_json(path: str | Path, result: AlignmentResult) -> None:
     write_json(path, {
         "format": RESULT_FORMAT, "version": RESULT_VERSION, "id_scan": result.id_scan,
         "scan_path": result.scan_path, "info": result.info,
+        "scan_frame": {"units": "m", "up": "+z",
+                       "file_to_scan": np.asarray(result.file_to_scan, dtype=float).tolist()},
         "alignments": [alignment_to_json(a) for a in result.alignments],
     }, indent=1)
 
@@ -170,5 +176,14 @@ def read_result_json(path: str | Path) -> AlignmentResult:
             bbox=np.asarray(float_vector(require(item, "bbox", path, where), 3, path, f"{where}.bbox")),
             sym=sym, scores={k: float(v) for k, v in scores.items()}, cad_path=str(item.get("cad_path", "")),
         ))
+    frame = data.get("scan_frame", {})       # results written before it was recorded: the file's own frame
+    if not isinstance(frame, dict):
+        raise FormatError(path, "scan_frame", "expected an object")
+    try:
+        file_to_scan = np.asarray(frame.get("file_to_scan", np.eye(4).tolist()), dtype=float)
+    except (TypeError, ValueError):
+        file_to_scan = None
+    if file_to_scan is None or file_to_scan.shape != (4, 4) or not np.all(np.isfinite(file_to_scan)):
+        raise FormatError(path, "scan_frame.file_to_scan", "expected a 4x4 matrix of numbers")
     return AlignmentResult(id_scan=str(require(data, "id_scan", path, "")), alignments=alignments,
-                           scan_path=str(data.get("scan_path", "")), info=data.get("info", {}))
+                           scan_path=str(data.get("scan_path", "")), info=data.get("info", {}), file_to_scan=file_to_scan)

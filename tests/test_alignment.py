@@ -15,13 +15,13 @@ from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid, distance_field
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
-from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg
+from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg, transform_points
 from scan2cad.core.meshes import MeshData, cad_box, load_cad_mesh
 from scan2cad.core.pipeline import Cancelled, align_scene, load_cad_model
 from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_points, explained_shares, fits_in_scan,
                                   front_openness, prune, select, suppress)
 from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
-from scan2cad.core.results import read_predictions_csv, write_predictions_csv
+from scan2cad.core.results import read_predictions_csv, read_result_json, write_predictions_csv
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
 
 
@@ -595,6 +595,10 @@ def test_align_cli_reads_a_y_up_scan_into_the_same_poses(tmp_path):
 
     z_up = poses("z_up")
     assert z_up and poses("y_up", "--up", "y") == z_up
+    # The result says how the file's numbers map into its frame, so a pose can go back to them.
+    back = read_result_json(tmp_path / "y_up.json")
+    assert np.allclose(transform_points(back.file_to_scan, y_up), mesh.vertices)
+    assert np.allclose(read_result_json(tmp_path / "z_up.json").file_to_scan, np.eye(4))
 
 
 def test_pose_from_keypoint_pairs_by_cma_es():

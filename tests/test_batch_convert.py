@@ -140,8 +140,10 @@ def test_a_corrupt_scan_is_reported_and_the_rest_converted(batch_inputs, tmp_pat
     assert proc.returncode == 1
     rows = _summary(tmp_path / "out")
     assert rows["good"]["status"] == "ok" and rows["broken"]["status"] == "failed"
-    placed = read_result_json(tmp_path / "out" / "good.json").alignments
+    result = read_result_json(tmp_path / "out" / "good.json")
+    placed = result.alignments
     assert placed and all(np.abs(a.pose.t[:2] - (1.0, 0.5)).max() < 1.2 for a in placed)  # on room0's floor, in metres
+    assert np.allclose(result.file_to_scan, np.diag([0.001, 0.001, 0.001, 1.0]))  # and how to go back to millimetres
     assert "broken" in proc.stderr and rows["broken"]["error"]
     assert not (tmp_path / "out" / "broken.json").exists()
 

@@ -8,8 +8,8 @@ from builders import CHAIR, TABLE, model, prediction, scan, scan_pose
 from scan2cad.core.annotations import derive_appearances, read_annotations, read_appearances, write_annotations
 from scan2cad.core.datasets import Dataset, ShapeNetLibrary, scannet_mesh_path
 from scan2cad.core.errors import FormatError
-from scan2cad.core.geometry import Pose, quat_angle_deg
-from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh
+from scan2cad.core.geometry import Pose, quat_angle_deg, transform_points
+from scan2cad.core.meshes import load_cad_mesh, load_scan_mesh, scan_file_to_scan
 from scan2cad.core.results import (Alignment, AlignmentResult, read_predictions_csv, read_result_json,
                                    write_predictions_csv, write_result_json)
 from scan2cad.core.voxels import VoxelGrid, read_voxel_grid, write_voxel_grid
@@ -188,8 +188,18 @@ def test_result_json_round_trip_and_errors(tmp_path):
     (b,) = back.alignments
     assert back.id_scan == "scene0001_00" and back.info == {"seed": 0}
     assert np.allclose(b.pose.matrix(), pose.matrix()) and b.sym == a.sym and b.scores == a.scores
+    assert np.array_equal(back.file_to_scan, np.eye(4))
     data = json.loads((tmp_path / "r.json").read_text())
-    assert data["alignments"][0]["category"] == "chair"
+    assert data["alignments"][0]["category"] == "chair" and data["scan_frame"]["units"] == "m"
+    # Results written before the scan frame was recorded read as in the file's own frame.
+    del data["scan_frame"]
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    assert np.array_equal(read_result_json(tmp_path / "old.json").file_to_scan, np.eye(4))
+    data["scan_frame"] = {"file_to_scan": [[1, 0], [0, 1]]}
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(FormatError, match=r"scan_frame.file_to_scan: expected a 4x4 matrix"):
+        read_result_json(tmp_path / "bad.json")
+    del data["scan_frame"]
     data["alignments"][0]["pose"]["rotation"] = [1, 1, 0, 0]
     (tmp_path / "r.json").write_text(json.dumps(data))
     with pytest.raises(FormatError, match=r"r.json: alignments\[0\].pose.rotation: quaternion is not unit length"):
@@ -214,6 +224,12 @@ def test_meshes_load_with_colours_and_fail_clearly(tmp_path, rng):
     assert np.allclose(load_scan_mesh(tmp_path / "room.glb", up="z").vertices, m.vertices, atol=1e-6)
     with pytest.raises(ValueError, match="unknown up axis 'x'"):
         load_scan_mesh(tmp_path / "room.ply", up="x")
+    # The matrix a result records for the file agrees with how the file is read.
+    for name, up in (("room.ply", None), ("room.glb", None), ("y_up.obj", "y"), ("room.glb", "z")):
+        raw = np.asarray(trimesh.load(tmp_path / name, force="mesh", process=False).vertices)
+        assert np.allclose(transform_points(scan_file_to_scan(tmp_path / name, up=up), raw),
+                           load_scan_mesh(tmp_path / name, up=up).vertices, atol=1e-8)
+    assert np.allclose(scan_file_to_scan(tmp_path / "room.ply", "mm"), np.diag([0.001, 0.001, 0.001, 1]))
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")
     with pytest.raises(FormatError, match="bad.ply: cannot read mesh"):
         load_scan_mesh(tmp_path / "bad.ply")
