@@ -119,7 +119,7 @@ def _scan_file_up(suffix: str, up: str | None) -> str:
 
 def scan_file_to_scan(path: str | Path, units: str = "m", up: str | None = None) -> np.ndarray:
     """4x4 from a scan mesh file's numbers to the scan coordinates :func:`load_scan_mesh` gives
-    (metres, +Z up); results are in those, and this maps them back to the file's frame."""
+    (metres, +Z up). Results are in those; the inverse takes them back to the file's frame."""
     M = np.eye(4)
     if _scan_file_up(Path(path).suffix.lower(), up) == "y":
         M[:3, :3] = Z_UP_TO_Y_UP[:3, :3].T
