@@ -78,7 +78,8 @@ class PredictionRow:
 @dataclass
 class AlignmentResult:
     """Alignments in scan coordinates: metres, +Z up. ``file_to_scan`` maps the scan file's own
-    numbers (a mesh in centimetres, or +Y up) into them, so its inverse takes a pose back."""
+    numbers (a mesh in centimetres, or +Y up) into them, so its inverse takes a pose back; the
+    identity for a scan given as a grid or a ``.vox``, and for a Blender scene's export."""
 
     id_scan: str
     alignments: list[Alignment]
