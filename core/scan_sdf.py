@@ -25,11 +25,9 @@ import numpy as np
 
 from .fusion import TRUNCATION, VOXEL, Camera, DepthRenderer
 from .geometry import affine_inverse
-from .meshes import MeshData, load_scan_mesh
+from .meshes import SCAN_SUFFIXES, MeshData, load_scan_mesh
 from .threads import map_in_threads, thread_count
 from .voxels import VoxelGrid, read_voxel_grid
-
-MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
 
 
 @dataclass
@@ -354,6 +352,6 @@ def load_scan_sdf(path: str | Path, voxel: float = VOXEL, units: str = "m", up: 
     suffix = path.suffix.lower()
     if suffix in (".vox", ".vox2", ".sdf"):
         return scan_sdf_from_grid(read_voxel_grid(path))
-    if suffix in MESH_SUFFIXES:
+    if suffix in SCAN_SUFFIXES:
         return scan_sdf_from_mesh(load_scan_mesh(path, units, up=up), voxel)
     raise ValueError(f"{path}: not a scan SDF or mesh (use .vox, .ply, .obj or .glb)")
