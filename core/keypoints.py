@@ -60,7 +60,7 @@ def harris_keypoints(scan: ScanSDF, settings: HarrisSettings = HarrisSettings())
     from scipy.ndimage import maximum_filter
 
     response = harris_response(scan, settings)
-    surface = scan.known & (np.abs(scan.sdf) <= scan.voxel)
+    surface = scan.surface_mask()
     # Peaks among surface voxels only: the response's own maximum often lies just off the surface.
     response = np.where(surface, response, -np.inf).astype(np.float32)
     peak = response == maximum_filter(response, size=2 * settings.nms_radius + 1)

@@ -146,7 +146,7 @@ def prepare_scan(scan: ScanSDF | str | Path, units: str = "m", up: str | None = 
         scan = load_scan_sdf(scan, units=units, up=up)
         if Path(scan_path).suffix.lower() in SCAN_SUFFIXES:
             file_to_scan = scan_file_to_scan(scan_path, units, up)
-    observed = int(np.count_nonzero(scan.known & (np.abs(scan.sdf) <= scan.voxel)))
+    observed = int(np.count_nonzero(scan.surface_mask()))
     if observed == 0:
         raise ValueError(f"{scan_path or 'the scan'}: no observed surface (an empty or degenerate scan)")
     return scan, scan_path, file_to_scan
@@ -208,6 +208,7 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
         scores = {"confidence": fit.confidence, "observed_share": fit.observed_share, "misfit": fit.misfit,
                   "surface_fit": fit.surface_fit, "inlier_share": fit.inlier_share,
                   "explained_share": fit.explained_share, "front_openness": fit.front_openness,
+                  "structure_share": fit.structure_share,
                   "compatibility": c.compatibility, "energy": c.energy,
                   "support": float(c.support)}
         alignments.append(cad.alignment(poses[i], scores))

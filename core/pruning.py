@@ -37,6 +37,13 @@ pushed in at a desk, face the desk (29 of 38 the other way), so their fronts wei
 turned 180 degrees about the vertical, and its heatmaps do not tell the two apart either,
 so the open front weighs in: ``front_weight`` 0.3 raises a rank by 35 % at most (chosen on
 the benchmark and seed-7 rooms with the swaps of :func:`select`, docs/BENCHMARKS.md).
+
+Last, the rank is weighed against fits that the room itself gives: a thin model fits a bare
+stretch of wall or floor as well as its object, and the box around it holds nothing else to
+explain. The structure share is the part of the fitting CAD surface that lies on the room's
+floor and walls (:mod:`.room_structure`), and ``structure_weight`` 2 divides a rank by up to
+e^2: a right placement rarely has more than a third of its fit there (a cabinet's back on its
+wall, a chair's feet on the floor).
 """
 from __future__ import annotations
 
@@ -48,6 +55,7 @@ from scipy.ndimage import map_coordinates
 from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
 from .categories import catid_for_name
 from .geometry import affine_inverse
+from .room_structure import structure_voxels
 from .scan_sdf import ScanSDF
 
 
@@ -65,6 +73,10 @@ class PruneSettings:
     # Synsets whose front does not face the open room: chairs are pushed in at a desk or a table.
     front_exempt: tuple[str, ...] = (catid_for_name("chair"),)
     swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
+    # Rank factor exp(-structure_weight * share of the fitting surface on the room's floor and
+    # walls); 0: off (chosen on the benchmark and seed-19 rooms, checked on the seed-7 and
+    # seed-29 ones, docs/BENCHMARKS.md).
+    structure_weight: float = 2.0
 
 
 @dataclass
@@ -75,6 +87,7 @@ class Fit:
     inlier_share: float = 0.0      # of the CAD surface, on the observed scan surface
     explained_share: float = 0.0   # of the observed scan surface in the box, on the CAD surface
     front_openness: float = 0.0    # of the slab in front of the box (CAD -Z), observed free space
+    structure_share: float = 0.0   # of the CAD surface on the scan surface, the share on floor or wall
 
     @property
     def surface_fit(self) -> float:
@@ -107,10 +120,11 @@ def _candidate_boxes(boxes: list[tuple[np.ndarray, np.ndarray]], poses: list[np.
 
 
 def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarray], models: list[int],
-                 fit_distance: float = 1.5) -> list[Fit]:
+                 fit_distance: float = 1.5, structure: np.ndarray | None = None) -> list[Fit]:
     """How each candidate's CAD surface points (``surfaces[models[i]]``, posed by ``poses[i]``,
     CAD -> scan) agree with the scan (the inlier share counts points within ``fit_distance``
-    voxels of the scan surface)."""
+    voxels of the scan surface; of those, the structure share the ones on ``structure``, a
+    boolean grid of the room's floor and walls, :func:`.room_structure.structure_voxels`)."""
     fits: list[Fit | None] = [None] * len(poses)
     models = np.asarray(models, dtype=np.int64).reshape(-1)
     for m in np.unique(models):
@@ -127,11 +141,16 @@ def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarr
             values, known = values.reshape(len(chunk), -1), known.reshape(len(chunk), -1)
             seen = known & (values > -scan.truncation)
             misfit = np.mean(np.where(seen, values, 0.0) ** 2, axis=1)
-            inliers = np.mean(seen & (np.abs(values) < fit_distance * scan.voxel), axis=1)
+            fitting = seen & (np.abs(values) < fit_distance * scan.voxel)
+            inliers = fitting.mean(axis=1)
+            on_structure = np.zeros(len(chunk))
+            if structure is not None:
+                flags = scan.sample_mask(structure, world.reshape(-1, 3)).reshape(len(chunk), -1)
+                on_structure = (flags & fitting).sum(axis=1) / np.maximum(fitting.sum(axis=1), 1)
             observed = seen.mean(axis=1)
             for c, i in enumerate(chunk):
                 fits[i] = Fit(float(observed[c]), float(misfit[c]), 1 - np.sqrt(float(misfit[c])) / scan.truncation,
-                              float(inliers[c]))
+                              float(inliers[c]), structure_share=float(on_structure[c]))
     return fits
 
 
@@ -140,7 +159,7 @@ class ScanSurface:
 
     def __init__(self, scan: ScanSDF):
         self.scan = scan
-        self.mask = scan.known & (np.abs(scan.sdf) <= scan.voxel)   # scan.surface_voxels(), as a grid
+        self.mask = scan.surface_mask()
         self.voxel = scan.voxel
 
     def voxels_near(self, corners: np.ndarray) -> list[np.ndarray]:
@@ -315,7 +334,8 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     ``catids[m]``: model m's synset, whose front weighs nothing if in ``settings.front_exempt``."""
     if not len(poses):
         return [], []
-    fits = fits_in_scan(scan, surfaces, poses, models, settings.fit_distance)
+    structure = structure_voxels(scan) if settings.structure_weight else None
+    fits = fits_in_scan(scan, surfaces, poses, models, settings.fit_distance, structure)
     support = np.ones(len(poses)) if supports is None else np.asarray(supports, dtype=np.float64)
     ok = [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
           and f.confidence >= settings.min_confidence and support[i] >= settings.min_support]
@@ -328,10 +348,12 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     for i, share in zip(ok, front_openness(scan, boxes, [poses[i] for i in ok], [models[i] for i in ok])):
         fits[i].front_openness = float(share)
     # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
-    # models, true correspondences are decisive) and by the open space in front.
+    # models, true correspondences are decisive), by the open space in front and against a
+    # fit that the room's bare floor and walls give.
     facing = np.array([catids is None or catids[m] not in settings.front_exempt for m in models], dtype=float)
     rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
-            * np.exp(settings.front_weight * facing * np.array([f.front_openness for f in fits])))
+            * np.exp(settings.front_weight * facing * np.array([f.front_openness for f in fits]))
+            * np.exp(-settings.structure_weight * np.array([f.structure_share for f in fits])))
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     matrices, centre, _ = _candidate_boxes(boxes, poses, models)
     centres = _posed(matrices, centre[:, None])[:, 0]

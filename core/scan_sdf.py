@@ -54,10 +54,14 @@ class ScanSDF:
     def grid_to_world(self, ijk: np.ndarray) -> np.ndarray:
         return np.asarray(ijk, dtype=np.float64) @ self.grid2world[:3, :3].T + self.grid2world[:3, 3]
 
+    def _nearest_voxels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The indices (N, 3) of the voxels nearest to the points and which of them lie in the grid."""
+        ijk = np.round(self.world_to_grid(points)).astype(np.int64)
+        return ijk, np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
+
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(sdf, known) at the voxels nearest to the points; outside the grid: (-truncation, False)."""
-        ijk = np.round(self.world_to_grid(points)).astype(np.int64)
-        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
+        ijk, inside = self._nearest_voxels(points)
         values = np.full(len(ijk), -self.truncation, dtype=np.float32)
         known = np.zeros(len(ijk), dtype=bool)
         i, j, k = ijk[inside].T
@@ -65,10 +69,21 @@ class ScanSDF:
         known[inside] = self.known[i, j, k]
         return values, known
 
+    def sample_mask(self, mask: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """``mask`` (a boolean grid of the scan's shape) at the voxels nearest to the points;
+        False outside the grid."""
+        ijk, inside = self._nearest_voxels(points)
+        out = np.zeros(len(ijk), dtype=bool)
+        out[inside] = mask[tuple(ijk[inside].T)]
+        return out
+
+    def surface_mask(self, band: float | None = None) -> np.ndarray:
+        """The grid's observed voxels within ``band`` (default: one voxel) of the surface."""
+        return self.known & (np.abs(self.sdf) <= (self.voxel if band is None else band))
+
     def surface_voxels(self, band: float | None = None) -> np.ndarray:
-        """(N, 3) indices of observed voxels within ``band`` (default: one voxel) of the surface."""
-        band = self.voxel if band is None else band
-        return np.argwhere(self.known & (np.abs(self.sdf) <= band))
+        """(N, 3) indices of :meth:`surface_mask`'s voxels."""
+        return np.argwhere(self.surface_mask(band))
 
     def to_voxel_grid(self) -> VoxelGrid:
         return VoxelGrid(np.where(self.known, self.sdf, -self.truncation).astype(np.float32), self.voxel, self.grid2world)

@@ -22,6 +22,7 @@ from scan2cad.core.pruning import (PruneSettings, ScanSurface, cad_surface_point
                                   front_openness, prune, select, suppress)
 from scan2cad.core.refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from scan2cad.core.results import read_predictions_csv, read_result_json, write_predictions_csv
+from scan2cad.core.room_structure import structure_voxels
 from scan2cad.core.scan_sdf import ScanSDF, load_scan_sdf
 
 
@@ -259,7 +260,8 @@ def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch)
         height = (0.5 - 1 / 60 if m == 0 else 0.3) * scale[1] + rng.uniform(-0.05, 0.05)
         poses.append(upright_pose(rng.uniform(0, 360), [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), height],
                                   scale).matrix())
-    fits = fits_in_scan(scan, surfaces, poses, models)
+    structure = structure_voxels(scan)
+    fits = fits_in_scan(scan, surfaces, poses, models, structure=structure)
     shares = explained_shares(ScanSurface(scan), dfs, boxes, poses, models)
     openness = front_openness(scan, boxes, poses, models)
     surface_voxels = scan.grid_to_world(scan.surface_voxels())
@@ -268,7 +270,10 @@ def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch)
         seen = known & (values > -scan.truncation)
         assert fit.observed_share == pytest.approx(seen.mean())
         assert fit.misfit == pytest.approx(np.mean(np.where(seen, values, 0.0) ** 2))
-        assert fit.inlier_share == pytest.approx(np.mean(seen & (np.abs(values) < 1.5 * scan.voxel)))
+        fitting = seen & (np.abs(values) < 1.5 * scan.voxel)
+        assert fit.inlier_share == pytest.approx(np.mean(fitting))
+        on_floor = scan.sample_mask(structure, surfaces[m] @ M[:3, :3].T + M[:3, 3])
+        assert fit.structure_share == pytest.approx((on_floor & fitting).sum() / max(fitting.sum(), 1))
         centre, half = boxes[m]
         local = (surface_voxels - M[:3, 3]) @ np.linalg.inv(M[:3, :3]).T
         scale = np.linalg.norm(M[:3, :3], axis=0)
@@ -282,6 +287,9 @@ def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch)
         assert open_share == pytest.approx(np.mean(known & (values > scan.voxel)))
     # Figures that tell the candidates apart, so that a mix-up would show.
     assert len({(round(f.inlier_share, 6), round(x, 6), round(y, 6)) for f, x, y in zip(fits, shares, openness)}) >= 5
+    # The scan is a floor alone: whatever fits, fits on it.
+    assert all(f.structure_share == (1.0 if f.inlier_share > 0 else 0.0) for f in fits)
+    assert sum(f.inlier_share > 0 for f in fits) >= 3
 
 
 def test_of_two_equally_fitting_turns_the_one_facing_observed_space_goes_first():
