@@ -74,8 +74,8 @@ class PruneSettings:
     front_exempt: tuple[str, ...] = (catid_for_name("chair"),)
     swap_passes: int = 5               # passes of swaps after the greedy choice (select); 0: greedy alone
     # Rank factor exp(-structure_weight * share of the fitting surface on the room's floor and
-    # walls); 0: off (chosen on the benchmark and seed-19 rooms, checked on the seed-7 and
-    # seed-29 ones, docs/BENCHMARKS.md).
+    # walls); 0: off (chosen on the benchmark and seed-19 rooms, checked on the seed-7, seed-29
+    # and seed-31 ones, docs/BENCHMARKS.md).
     structure_weight: float = 2.0
 
 

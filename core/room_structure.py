@@ -4,9 +4,9 @@ Pruning uses it to tell an object's surface from the room's. A thin CAD model (a
 panel, a cabinet seen from the front) fits a stretch of bare wall or floor about as well as
 it fits the object it belongs to: its surface lies on the scan's surface there, and a box
 around it holds nothing else. Over the benchmark, seed-19 and seed-7 rooms (docs/BENCHMARKS.md),
-2 of the 316 right placements had more than 70 % of their fitting surface on the floor or
-wall voxels of the rule below (a bathtub in its corner, a trash bin against a wall), and 3,731
-of the 50,276 wrong candidates did.
+none of the 316 right placements had more than 70 % of its fitting surface on the floor or
+wall voxels of the rule below (one had more than 50 %), and 3,426 of the 50,276 wrong
+candidates did.
 
 The rule needs a gravity-aligned scan (+Z up, as the whole pipeline assumes) and nothing
 about the room's shape:
