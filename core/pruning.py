@@ -137,7 +137,8 @@ def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarr
         step = max(1, _POINTS_PER_CHUNK // len(points))
         for chunk in (candidates[k:k + step] for k in range(0, len(candidates), step)):
             world = _posed(np.stack([np.asarray(poses[i], dtype=np.float64) for i in chunk]), points)
-            values, known = scan.sample(world.reshape(-1, 3))
+            voxels = scan.nearest_voxels(world.reshape(-1, 3))
+            values, known = scan.sample_voxels(voxels)
             values, known = values.reshape(len(chunk), -1), known.reshape(len(chunk), -1)
             seen = known & (values > -scan.truncation)
             misfit = np.mean(np.where(seen, values, 0.0) ** 2, axis=1)
@@ -145,7 +146,7 @@ def fits_in_scan(scan: ScanSDF, surfaces: list[np.ndarray], poses: list[np.ndarr
             inliers = fitting.mean(axis=1)
             on_structure = np.zeros(len(chunk))
             if structure is not None:
-                flags = scan.sample_mask(structure, world.reshape(-1, 3)).reshape(len(chunk), -1)
+                flags = scan.sample_mask(structure, voxels).reshape(len(chunk), -1)
                 on_structure = (flags & fitting).sum(axis=1) / np.maximum(fitting.sum(axis=1), 1)
             observed = seen.mean(axis=1)
             for c, i in enumerate(chunk):

@@ -54,14 +54,19 @@ class ScanSDF:
     def grid_to_world(self, ijk: np.ndarray) -> np.ndarray:
         return np.asarray(ijk, dtype=np.float64) @ self.grid2world[:3, :3].T + self.grid2world[:3, 3]
 
-    def _nearest_voxels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The indices (N, 3) of the voxels nearest to the points and which of them lie in the grid."""
+    def nearest_voxels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The indices (N, 3) of the voxels nearest to the points and which of them lie in the
+        grid: one mapping for several look-ups (:meth:`sample_voxels`, :meth:`sample_mask`)."""
         ijk = np.round(self.world_to_grid(points)).astype(np.int64)
         return ijk, np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
 
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(sdf, known) at the voxels nearest to the points; outside the grid: (-truncation, False)."""
-        ijk, inside = self._nearest_voxels(points)
+        return self.sample_voxels(self.nearest_voxels(points))
+
+    def sample_voxels(self, voxels: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample` at the voxels :meth:`nearest_voxels` gave."""
+        ijk, inside = voxels
         values = np.full(len(ijk), -self.truncation, dtype=np.float32)
         known = np.zeros(len(ijk), dtype=bool)
         i, j, k = ijk[inside].T
@@ -69,10 +74,10 @@ class ScanSDF:
         known[inside] = self.known[i, j, k]
         return values, known
 
-    def sample_mask(self, mask: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """``mask`` (a boolean grid of the scan's shape) at the voxels nearest to the points;
-        False outside the grid."""
-        ijk, inside = self._nearest_voxels(points)
+    def sample_mask(self, mask: np.ndarray, voxels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """``mask`` (a boolean grid of the scan's shape) at the voxels :meth:`nearest_voxels`
+        gave; False outside the grid."""
+        ijk, inside = voxels
         out = np.zeros(len(ijk), dtype=bool)
         out[inside] = mask[tuple(ijk[inside].T)]
         return out

@@ -272,7 +272,7 @@ def test_pruning_figures_of_many_candidates_are_each_candidates_own(monkeypatch)
         assert fit.misfit == pytest.approx(np.mean(np.where(seen, values, 0.0) ** 2))
         fitting = seen & (np.abs(values) < 1.5 * scan.voxel)
         assert fit.inlier_share == pytest.approx(np.mean(fitting))
-        on_floor = scan.sample_mask(structure, surfaces[m] @ M[:3, :3].T + M[:3, 3])
+        on_floor = scan.sample_mask(structure, scan.nearest_voxels(surfaces[m] @ M[:3, :3].T + M[:3, 3]))
         assert fit.structure_share == pytest.approx((on_floor & fitting).sum() / max(fitting.sum(), 1))
         centre, half = boxes[m]
         local = (surface_voxels - M[:3, 3]) @ np.linalg.inv(M[:3, :3]).T

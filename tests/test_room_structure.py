@@ -39,7 +39,7 @@ def test_structure_is_the_floor_and_the_walls_not_the_furniture():
     structure = structure_voxels(scan)
 
     def at(point):
-        return bool(scan.sample_mask(structure, np.array([point]))[0])
+        return bool(scan.sample_mask(structure, scan.nearest_voxels(np.array([point])))[0])
 
     assert at([2.0, 3.0, 0.0]) and at([3.0, 0.5, -0.05])          # the floor's band
     assert at([0.0, 2.0, 1.2]) and at([2.0, 4.0, 2.5])            # walls, low and high
