@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT := out/demo
 
-.PHONY: demo test extension weights clean
+.PHONY: demo test extension weights ranker clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "Python 3.11 is needed (the bpy module exists only for it): make PYTHON=python3.11 ...")'
@@ -80,6 +80,21 @@ weights: $(STAMP)
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
 	cp $(WEIGHTS_WORK)/run4/curves.png model/weights/training_curves_stage3.png
+
+# Pruning's learned candidate ranker (core/candidate_ranker.json), from the shipped weights in
+# about 25 minutes on 2 cores: two sets of 24 synthetic rooms (CAD libraries seed 19 and 7, no
+# model in common with the network's training), a bench run on each that writes every candidate
+# pruning ranked (its rank without a ranker), and the fit of the trees to them (seconds).
+RANKER_WORK ?= build/ranker
+ranker: $(STAMP)
+	$(BIN)/scan2cad synth --out $(RANKER_WORK)/rooms19 --scenes 24 --seed 19 --no-vox
+	$(BIN)/scan2cad synth --out $(RANKER_WORK)/rooms7 --scenes 24 --seed 7 --no-vox
+	$(BIN)/scan2cad bench --data $(RANKER_WORK)/rooms19 --out $(RANKER_WORK)/bench19 \
+		--candidates $(RANKER_WORK)/candidates19 --prune ranker=
+	$(BIN)/scan2cad bench --data $(RANKER_WORK)/rooms7 --out $(RANKER_WORK)/bench7 \
+		--candidates $(RANKER_WORK)/candidates7 --prune ranker=
+	$(BIN)/scan2cad train-ranker --set $(RANKER_WORK)/rooms19 $(RANKER_WORK)/candidates19 \
+		--set $(RANKER_WORK)/rooms7 $(RANKER_WORK)/candidates7 --out core/candidate_ranker.json
 
 clean:
 	rm -rf out dist build .pytest_cache

@@ -234,15 +234,42 @@ def _with_options(settings, options: list[str] | None, flag: str):
 
     numeric = {f.name: f.type for f in fields(settings) if f.type in ("int", "float", int, float)}
     lists = {f.name for f in fields(settings) if f.type in ("tuple[str, ...]", tuple[str, ...])}  # a,b; empty: none
+    strings = {f.name for f in fields(settings) if f.type in ("str", str)}  # empty: off
     for option in options or []:
         name, _, value = option.partition("=")
+        if name in strings:
+            setattr(settings, name, value.strip())
+            continue
         if name in lists:
             setattr(settings, name, tuple(v.strip() for v in value.split(",") if v.strip()))
             continue
         if name not in numeric or not value:
-            raise ValueError(f"{flag} {option!r}: give NAME=VALUE with NAME one of {', '.join(sorted(set(numeric) | lists))}")
+            raise ValueError(f"{flag} {option!r}: give NAME=VALUE with NAME one of "
+                             f"{', '.join(sorted(set(numeric) | lists | strings))}")
         setattr(settings, name, (int if numeric[name] in ("int", int) else float)(value))
     return settings
+
+
+def _cmd_train_ranker(args) -> int:
+    import time
+
+    import numpy as np
+
+    from .core.candidate_ranker import fit_ranker, training_set
+    from .core.fileio import write_json
+
+    parts = [training_set(data, candidates) for data, candidates in args.set]
+    X = np.concatenate([x for x, _ in parts])
+    y = np.concatenate([t for _, t in parts])
+    started = time.perf_counter()
+    spec = fit_ranker(X, y, max_depth=args.max_depth, iterations=args.iterations, seed=args.seed)
+    spec["command"] = "scan2cad " + " ".join(args.argv)
+    spec["sets"] = [{"data": d, "candidates": c, "candidates_n": int(len(t)), "right": int(t.sum())}
+                    for (d, c), (_, t) in zip(args.set, parts)]
+    write_json(args.out, spec)
+    print(f"{len(y)} candidates, {int(y.sum())} right; {len(spec['trees'])} trees fitted in "
+          f"{time.perf_counter() - started:.1f} s; wrote {args.out}")
+    return 0
 
 
 def _cmd_class_scales(args) -> int:
@@ -298,7 +325,7 @@ def _cmd_bench(args) -> int:
 
             predictor = Predictor(weights=args.weights, device=args.device)
         run_bench(args.data, args.out, predictor, settings=_with_acceptance(PipelineSettings(), args),
-                  label="oracle correspondences" if args.oracle else "scan2cad", **common)
+                  label="oracle correspondences" if args.oracle else "scan2cad", candidates=args.candidates, **common)
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.json'}")
     return 0
@@ -588,6 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--oracle", action="store_true",
                    help="use ground-truth correspondences instead of the network (measures alignment and pruning alone)")
+    p.add_argument("--candidates", metavar="DIR",
+                   help="also write every candidate pruning ranked, per scene DIR/ID.csv and its ranker features "
+                        "DIR/ID.npy (what scan2cad train-ranker learns from)")
     _acceptance_arguments(p)
     _method_arguments(p, "--methods")
     p.add_argument("--gallery", type=int, default=3, help="with several methods: scenes in the gallery (default 3)")
@@ -616,6 +646,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     _acceptance_arguments(p)
     p.set_defaults(func=_cmd_batch)
+
+    p = sub.add_parser("train-ranker", help="fit pruning's learned candidate ranker to candidates of benchmark runs",
+                       description="Gradient-boosted trees (scikit-learn) on the candidates that scan2cad bench "
+                                   "--candidates wrote, labelled right or wrong by the benchmark's thresholds against "
+                                   "their dataset's annotations; written as JSON for --prune ranker=FILE "
+                                   "(core/candidate_ranker.json is the shipped one).")
+    p.add_argument("--set", nargs=2, action="append", required=True, metavar=("DATA", "CANDIDATES"),
+                   help="a dataset folder and the candidates folder of a bench run on it (repeatable)")
+    p.add_argument("--out", required=True, help="the ranker (JSON)")
+    p.add_argument("--max-depth", type=int, default=3, help="depth of each tree (default 3)")
+    p.add_argument("--iterations", type=int, default=200, help="trees (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.set_defaults(func=_cmd_train_ranker)
 
     p = sub.add_parser("class-scales", help="class average scales of a dataset's scans (the FPFH baseline's fixed scales)",
                        description="The mean per-axis scale of the annotated models of each benchmark class over a "

@@ -106,9 +106,12 @@ def _spread(values: list[float]) -> dict:
 def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str | None = None, scenes: int | None = None,
               pool: int | None = None, seed: int = 0, settings: PipelineSettings | None = None,
               command: str = "", label: str = "scan2cad", progress: bool = True, method: str = "scan2cad",
-              fpfh_settings=None, scans: str | Path | None = None, shapenet: str | Path | None = None) -> dict:
+              fpfh_settings=None, scans: str | Path | None = None, shapenet: str | Path | None = None,
+              candidates: str | Path | None = None) -> dict:
     """``method``: ``scan2cad`` (the pipeline with ``predictor``, or true correspondences
-    without one) or ``fpfh`` (the paper's FPFH + RANSAC baseline, :mod:`core.fpfh_baseline`)."""
+    without one) or ``fpfh`` (the paper's FPFH + RANSAC baseline, :mod:`core.fpfh_baseline`).
+    ``candidates``: a folder for every candidate pruning ranked, per scene ``ID.csv`` (the
+    benchmark's rows) and ``ID.npy`` (their ranker features, :mod:`core.candidate_ranker`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     data = Dataset(data_dir, scans=scans, shapenet=shapenet)
@@ -147,7 +150,12 @@ def run_bench(data_dir: str | Path, out: str | Path, predictor=None, split: str 
                 from .oracle import OraclePredictor
 
                 scene_predictor = OraclePredictor(data.annotation(id_scan), cads)
-            result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan)
+            result = align_scene(_scan_input(data, id_scan), cads, scene_predictor, settings, id_scan=id_scan,
+                                 keep_candidates=candidates is not None)
+            if candidates is not None:
+                Path(candidates).mkdir(parents=True, exist_ok=True)
+                write_predictions_csv(Path(candidates) / f"{id_scan}.csv", result.candidates)
+                np.save(Path(candidates) / f"{id_scan}.npy", result.candidate_features)
         write_predictions_csv(out / "predictions" / f"{id_scan}.csv", result.alignments)
         write_result_json(out / "results" / f"{id_scan}.json", result)
         scores[id_scan] = [a.scores for a in result.alignments]

@@ -23,10 +23,11 @@ import numpy as np
 
 from .alignment import AlignSettings, ModelCorrespondences, align_models
 from .cad_df import cached_distance_field
+from .candidate_ranker import candidate_features
 from .geometry import SYM_NONE, Pose, affine_inverse, transform_points
 from .keypoints import HarrisSettings, harris_keypoints
 from .meshes import SCAN_SUFFIXES, MeshData, cad_box, cad_normaliser, load_cad_mesh, scan_file_to_scan
-from .pruning import PruneSettings, cad_surface_points, prune
+from .pruning import PruneSettings, cad_surface_points, facing_models, in_the_running, prune
 from .refinement import RefineSettings, distinct, refine_on_scan, shortlist
 from .results import Alignment, AlignmentResult
 from .scan_sdf import ScanSDF, load_scan_sdf
@@ -109,7 +110,8 @@ class PipelineSettings:
     keypoints: HarrisSettings = field(default_factory=HarrisSettings)
     align: AlignSettings = field(default_factory=AlignSettings)
     refine: RefineSettings = field(default_factory=RefineSettings)
-    prune: PruneSettings = field(default_factory=PruneSettings)
+    # The pipeline ranks with the learned ranker too; PruneSettings alone leave it off.
+    prune: PruneSettings = field(default_factory=lambda: PruneSettings(ranker="default"))
     min_compatibility: float = 0.5   # pairs below it are never kept, whatever Otsu says
     max_pairs: int | None = 4000     # decoded pairs at most (the best by compatibility)
     scan_units: str = "m"            # unit of a scan mesh's numbers: m, cm or mm
@@ -155,8 +157,12 @@ def prepare_scan(scan: ScanSDF | str | Path, units: str = "m", up: str | None = 
 def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: CorrespondencePredictor,
                 settings: PipelineSettings = PipelineSettings(), id_scan: str = "",
                 progress: Callable[[str, float], None] | None = None,
-                cancel: Callable[[], bool] | None = None) -> AlignmentResult:
+                cancel: Callable[[], bool] | None = None, keep_candidates: bool = False) -> AlignmentResult:
     """Posed CAD models for a scan (an SDF, a release ``.vox`` or a mesh file), best first.
+
+    With ``keep_candidates`` the result also holds every candidate that pruning ranked, placed
+    or not, with its ranker features (``candidates``, ``candidate_features``): what
+    ``scan2cad bench --candidates`` writes to train a ranker on.
 
     ``progress(stage, fraction_done)`` is called as stages finish; when ``cancel()`` returns
     True the run stops at the next stage boundary with :class:`Cancelled`. The same inputs
@@ -201,9 +207,10 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
 
     kept, fits = prune(scan, [p.matrix() for p in poses], models, surfaces, [(c.center, c.bbox) for c in cads],
                        [c.df for c in cads], settings.prune, caps=[c.max_count for c in cads],
-                       supports=[c.support for c in candidates], catids=[c.catid for c in cads])
-    alignments = []
-    for i in kept:
+                       supports=[c.support for c in candidates], catids=[c.catid for c in cads],
+                       compatibilities=[c.compatibility for c in candidates], energies=[c.energy for c in candidates])
+
+    def placed(i: int) -> Alignment:
         c, fit, cad = candidates[i], fits[i], cads[candidates[i].model]
         scores = {"confidence": fit.confidence, "observed_share": fit.observed_share, "misfit": fit.misfit,
                   "surface_fit": fit.surface_fit, "inlier_share": fit.inlier_share,
@@ -211,10 +218,22 @@ def align_scene(scan: ScanSDF | str | Path, cads: list[CadModel], predictor: Cor
                   "structure_share": fit.structure_share,
                   "compatibility": c.compatibility, "energy": c.energy,
                   "support": float(c.support)}
-        alignments.append(cad.alignment(poses[i], scores))
+        if fit.right_probability is not None:
+            scores["right_probability"] = fit.right_probability
+        return cad.alignment(poses[i], scores)
+
+    alignments = [placed(i) for i in kept]
     done("pruning")
+    ranked, features = [], None
+    if keep_candidates:
+        ranked = in_the_running(fits, [c.support for c in candidates], settings.prune)
+        facing = facing_models(models, [c.catid for c in cads], settings.prune)
+        features = candidate_features([fits[i] for i in ranked], [candidates[i].support for i in ranked],
+                                      [candidates[i].compatibility for i in ranked],
+                                      [candidates[i].energy for i in ranked], facing[ranked])
 
     info = {"seconds": seconds, "keypoints": int(len(keypoints)), "pairs_kept": int(len(pairs)),
             "pairs_tested": int(len(keypoints) * len(cads)), "compatibility_threshold": float(pred.threshold),
             "candidates": len(candidates), "cad_models": len(cads), "scan_voxels": list(scan.shape)}
-    return AlignmentResult(id_scan, alignments, scan_path, info, file_to_scan)
+    return AlignmentResult(id_scan, alignments, scan_path, info, file_to_scan,
+                           candidates=[placed(i) for i in ranked], candidate_features=features)

@@ -44,6 +44,12 @@ explain. The structure share is the part of the fitting CAD surface that lies on
 floor and walls (:mod:`.room_structure`), and ``structure_weight`` 2 divides a rank by up to
 e^2: a right placement rarely has more than a third of its fit there (a cabinet's back on its
 wall, a chair's feet on the floor).
+
+In the pipeline the rank is then the geometric mean of that product and a learned
+probability that the candidate is right (:mod:`.candidate_ranker`, ``ranker``): trees over
+the same figures, fitted to candidates of other rooms, say how they combine where a fixed
+product cannot (on rooms held out from everything, 230 of 384 objects placed against 221,
+docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -53,6 +59,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from .cad_df import DF_VOXEL, cad_to_df_grid, df_centres
+from .candidate_ranker import DEFAULT_RANKER, candidate_features, load_ranker
 from .categories import catid_for_name
 from .geometry import affine_inverse
 from .room_structure import structure_voxels
@@ -77,6 +84,9 @@ class PruneSettings:
     # walls); 0: off (chosen on the benchmark and seed-19 rooms, checked on the seed-7, seed-29
     # and seed-31 ones, docs/BENCHMARKS.md).
     structure_weight: float = 2.0
+    # The learned weight on the rank (:mod:`.candidate_ranker`): "default" (the shipped
+    # ensemble; the pipeline's setting), a JSON file of one, or "" (off: the hand-made rank alone).
+    ranker: str = ""
 
 
 @dataclass
@@ -88,6 +98,7 @@ class Fit:
     explained_share: float = 0.0   # of the observed scan surface in the box, on the CAD surface
     front_openness: float = 0.0    # of the slab in front of the box (CAD -Z), observed free space
     structure_share: float = 0.0   # of the CAD surface on the scan surface, the share on floor or wall
+    right_probability: float | None = None  # the learned ranker's, where one ranked it
 
     @property
     def surface_fit(self) -> float:
@@ -321,10 +332,24 @@ def select(centres: np.ndarray, order: np.ndarray, ranks: np.ndarray, radius: fl
     return sorted(kept_set, key=position.get)
 
 
+def facing_models(models: list[int], catids: list[str] | None, settings: PruneSettings) -> np.ndarray:
+    """1 per candidate whose model's front faces the open room, 0 where exempt (chairs)."""
+    return np.array([catids is None or catids[m] not in settings.front_exempt for m in models], dtype=float)
+
+
+def in_the_running(fits: list[Fit], supports: list[int] | None, settings: PruneSettings) -> list[int]:
+    """The candidates that :func:`prune` ranks (its filters passed), in input order."""
+    support = np.ones(len(fits)) if supports is None else np.asarray(supports, dtype=np.float64)
+    return [i for i, f in enumerate(fits) if f.observed_share >= settings.min_observed
+            and f.confidence >= settings.min_confidence and support[i] >= settings.min_support
+            and f.surface_fit >= settings.min_surface_fit]
+
+
 def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: list[np.ndarray],
           boxes: list[tuple[np.ndarray, np.ndarray]], dfs: list[np.ndarray],
           settings: PruneSettings = PruneSettings(), caps: list[int | None] | None = None,
-          supports: list[int] | None = None, catids: list[str] | None = None) -> tuple[list[int], list[Fit]]:
+          supports: list[int] | None = None, catids: list[str] | None = None,
+          compatibilities: list[float] | None = None, energies: list[float] | None = None) -> tuple[list[int], list[Fit]]:
     """Which candidates survive, best first, and every candidate's :class:`Fit`.
 
     Candidate i is the 4x4 CAD -> scan matrix ``poses[i]`` of model ``models[i]``; per model m,
@@ -332,7 +357,8 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
     frame), ``dfs[m]`` its 32^3 distance field and ``caps[m]`` how many of its candidates may be
     kept at most (None: no limit). ``supports[i]``: how many correspondences candidate i
     explains (None: 1 each), which weighs its rank and meets ``settings.min_support``;
-    ``catids[m]``: model m's synset, whose front weighs nothing if in ``settings.front_exempt``."""
+    ``catids[m]``: model m's synset, whose front weighs nothing if in ``settings.front_exempt``;
+    ``compatibilities[i]`` and ``energies[i]``: candidate i's, which the learned ranker reads."""
     if not len(poses):
         return [], []
     structure = structure_voxels(scan) if settings.structure_weight else None
@@ -345,16 +371,27 @@ def prune(scan: ScanSDF, poses: list[np.ndarray], models: list[int], surfaces: l
                               settings.fit_distance)
     for i, share in zip(ok, shares):
         fits[i].explained_share = float(share)
-    ok = [i for i in ok if fits[i].surface_fit >= settings.min_surface_fit]
+    ok = in_the_running(fits, supports, settings)
     for i, share in zip(ok, front_openness(scan, boxes, [poses[i] for i in ok], [models[i] for i in ok])):
         fits[i].front_openness = float(share)
     # The surface fit, weighted by the heatmap evidence (damped: the network's is weak on new
     # models, true correspondences are decisive), by the open space in front and against a
     # fit that the room's bare floor and walls give.
-    facing = np.array([catids is None or catids[m] not in settings.front_exempt for m in models], dtype=float)
+    facing = facing_models(models, catids, settings)
     rank = (np.array([f.surface_fit for f in fits]) * np.sqrt(support)
             * np.exp(settings.front_weight * facing * np.array([f.front_openness for f in fits]))
             * np.exp(-settings.structure_weight * np.array([f.structure_share for f in fits])))
+    if settings.ranker and ok:
+        if compatibilities is None or energies is None:
+            raise ValueError("the learned ranker reads each candidate's compatibility and energy: pass them, "
+                             "or turn it off (PruneSettings.ranker = '')")
+        ranker = load_ranker(DEFAULT_RANKER if settings.ranker == "default" else settings.ranker)
+        X = candidate_features([fits[i] for i in ok], support[ok], np.asarray(compatibilities)[ok],
+                               np.asarray(energies)[ok], facing[ok])
+        probability = ranker.probability(X)
+        for i, p in zip(ok, probability):
+            fits[i].right_probability = float(p)
+        rank[ok] = np.sqrt(rank[ok] * probability)
     order = np.array(sorted(ok, key=lambda i: -rank[i]), dtype=int)
     matrices, centre, _ = _candidate_boxes(boxes, poses, models)
     centres = _posed(matrices, centre[:, None])[:, 0]

@@ -86,6 +86,9 @@ class AlignmentResult:
     scan_path: str = ""
     info: dict = field(default_factory=dict)
     file_to_scan: np.ndarray = field(default_factory=lambda: np.eye(4))
+    # Every candidate pruning ranked and its ranker features (only when asked: align_scene's keep_candidates).
+    candidates: list[Alignment] = field(default_factory=list)
+    candidate_features: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- CSV

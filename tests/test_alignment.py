@@ -13,6 +13,7 @@ from scan2cad.core.alignment import (UPRIGHT, AlignSettings, ModelCorrespondence
                                     two_point_starts)
 from scan2cad.core.cad_df import DF_VOXEL, cad_to_df_grid, distance_field
 from scan2cad.core.cad_sets import cads_from_files, cads_from_library, name_of, random_pool
+from scan2cad.core.candidate_ranker import FEATURES
 from scan2cad.core.datasets import Dataset
 from scan2cad.core.evaluate import evaluate
 from scan2cad.core.geometry import Z_UP_TO_Y_UP, Pose, matrix_to_quat, quat_angle_deg, transform_points
@@ -455,9 +456,16 @@ def test_pipeline_with_true_correspondences_places_the_demo_objects(demo_scan, t
     for a in result.alignments:
         assert {"confidence", "observed_share", "surface_fit", "compatibility", "energy"} <= set(a.scores)
         assert a.scores["observed_share"] >= 0.3
-    # Deterministic, and cancellable between stages.
-    again = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID)
+        assert 0 <= a.scores["right_probability"] <= 1                   # the learned ranker's
+    # Deterministic (keeping every ranked candidate too changes nothing), and cancellable between stages.
+    again = align_scene(demo_scan, cads, oracle, id_scan=SCAN_ID, keep_candidates=True)
     assert [a.pose.as_dict() for a in again.alignments] == [a.pose.as_dict() for a in result.alignments]
+    assert result.candidates == [] and result.candidate_features is None
+    ranked = [(a.key, tuple(a.pose.t)) for a in again.candidates]
+    assert len(ranked) > len(result.alignments) and all((a.key, tuple(a.pose.t)) in ranked for a in result.alignments)
+    assert again.candidate_features.shape == (len(again.candidates), len(FEATURES))
+    compatibility = again.candidate_features[:, FEATURES.index("compatibility")]
+    assert np.allclose(compatibility, [a.scores["compatibility"] for a in again.candidates])
     with pytest.raises(Cancelled, match="keypoints"):
         align_scene(demo_scan, cads, oracle, progress=lambda s, f: stages.append(s), cancel=lambda: stages[-1] == "keypoints")
 
@@ -669,13 +677,15 @@ def test_align_options_reach_the_pose_settings_and_bad_ones_are_named(tmp_path):
     args = build_parser().parse_args(["bench", "--data", "D", "--out", "R", "--align", "scale_prior=5",
                                       "--align", "headings=8", "--min-support", "3", "--refine", "iterations=0",
                                       "--prune", "front_weight=0", "--prune", "suppression_radius=0.2",
-                                      "--prune", "front_exempt=", "--min-compatibility", "0.35"])
+                                      "--prune", "front_exempt=", "--prune", "ranker=",
+                                      "--min-compatibility", "0.35"])
     settings = _with_acceptance(PipelineSettings(), args)
     assert settings.min_compatibility == 0.35 != PipelineSettings().min_compatibility
     assert (settings.align.scale_prior, settings.align.headings, settings.prune.min_support) == (5.0, 8, 3)
     assert settings.refine.iterations == 0
     assert (settings.prune.front_weight, settings.prune.suppression_radius) == (0.0, 0.2)
     assert settings.prune.front_exempt == () != PruneSettings().front_exempt   # a list option, emptied
+    assert settings.prune.ranker == "" != PipelineSettings().prune.ranker        # a text option: the ranker off
     assert PipelineSettings().prune.front_weight == PruneSettings().front_weight > 0
     assert PipelineSettings().align.scale_prior == AlignSettings().scale_prior  # the defaults stay untouched
     proc = subprocess.run([sys.executable, "-m", "scan2cad", "bench", "--data", str(DEMO), "--out", str(tmp_path),
