@@ -97,6 +97,8 @@ def fit_ranker(X: np.ndarray, y: np.ndarray, max_depth: int = 3, iterations: int
         raise ValueError(f"the candidates need both right and wrong ones ({int(y.sum())} right of {len(y)})")
     model = HistGradientBoostingClassifier(max_depth=max_depth, max_iter=iterations, learning_rate=learning_rate,
                                            l2_regularization=1.0, random_state=seed).fit(X, y)
+    # The fitted trees are private attributes of scikit-learn's model: the check below refuses
+    # an export that does not give its probabilities.
     trees = []
     for (predictor,) in model._predictors:
         nodes = predictor.nodes

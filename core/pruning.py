@@ -48,8 +48,8 @@ wall, a chair's feet on the floor).
 In the pipeline the rank is then the geometric mean of that product and a learned
 probability that the candidate is right (:mod:`.candidate_ranker`, ``ranker``): trees over
 the same figures, fitted to candidates of other rooms, say how they combine where a fixed
-product cannot (on rooms held out from everything, 230 of 384 objects placed against 221,
-docs/BENCHMARKS.md).
+product cannot (on 72 rooms that nothing was chosen on, 335 of 545 objects placed against
+319, docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
