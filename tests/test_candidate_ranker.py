@@ -7,9 +7,9 @@ import pytest
 from builders import CHAIR, TABLE, model, prediction, scan, scan_pose
 from scan2cad.core.annotations import write_annotations
 from scan2cad.core.candidate_ranker import FEATURES, CandidateRanker, fit_ranker, load_ranker, training_set
-from scan2cad.core.pruning import PruneSettings, cad_surface_points, prune
+from scan2cad.core.pruning import PruneSettings, prune
 from scan2cad.core.results import write_predictions_csv
-from test_room_structure import BOARD, _room_scan, _yaw, UPRIGHT, Pose, matrix_to_quat
+from test_room_structure import BOARD, _room_scan, panel_on_board_and_on_wall
 
 COMPATIBILITY = FEATURES.index("compatibility")
 
@@ -71,13 +71,7 @@ def test_a_ranker_that_is_not_one_is_refused(tmp_path):
 
 def test_the_rankers_probability_weighs_prunings_rank(tmp_path):
     scan_sdf = _room_scan([BOARD])
-    # The thin panel of test_room_structure: on the board (right) and on a bare patch of wall.
-    df = np.broadcast_to(np.abs(np.arange(32) - 16.0)[None, None, :], (32, 32, 32)).astype(np.float32)
-    surface = cad_surface_points(df)
-    box = (np.array([0.0, 0.0, 1 / 60]), np.array([0.5, 0.5, 0.05]))
-    R = _yaw(np.array([0.0]))[0] @ UPRIGHT
-    poses = [Pose(np.array([2.0, 1.95, 1.2]) - R @ box[0], matrix_to_quat(R), np.ones(3)).matrix(),
-             Pose(np.array([2.0, 4.0, 1.2]) - R @ box[0], matrix_to_quat(R), np.ones(3)).matrix()]
+    df, surface, box, poses = panel_on_board_and_on_wall()      # on the board (right) and on bare wall
     args = (scan_sdf, poses, [0, 0], [surface], [box], [df])
     kw = dict(caps=[1], supports=[4, 6], compatibilities=[0.2, 0.9], energies=[1.0, 1.0])
     kept, _ = prune(*args, PruneSettings(), **kw)

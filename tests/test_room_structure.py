@@ -53,17 +53,21 @@ def test_structure_is_the_floor_and_the_walls_not_the_furniture():
     assert low_structure[:, :, :9].any() and not low_structure[:, :, 12:].any()
 
 
+def panel_on_board_and_on_wall():
+    """A thin upright panel (CAD z = 1/60, the middle of its box), 1 m square, which fits the
+    board's front face and a bare patch of wall equally well: its DF, surface points, box and
+    the two poses (on the board, on the wall), front (CAD -Z) towards -y, the room."""
+    df = np.broadcast_to(np.abs(np.arange(32) - 16.0)[None, None, :], (32, 32, 32)).astype(np.float32)
+    box = (np.array([0.0, 0.0, 1 / 60]), np.array([0.5, 0.5, 0.05]))
+    R = _yaw(np.array([0.0]))[0] @ UPRIGHT
+    poses = [Pose(np.array([x, y, 1.2]) - R @ box[0], matrix_to_quat(R), np.ones(3)).matrix()
+             for x, y in ((2.0, 1.95), (2.0, 4.0))]
+    return df, cad_surface_points(df), box, poses
+
+
 def test_a_thin_model_on_a_bare_wall_ranks_below_the_same_model_on_an_object():
     scan = _room_scan([BOARD])
-    # A thin upright panel (CAD z = 1/60, the middle of its box), 1 m square: it fits the board's
-    # front face and a bare patch of wall equally well.
-    df = np.broadcast_to(np.abs(np.arange(32) - 16.0)[None, None, :], (32, 32, 32)).astype(np.float32)
-    surface = cad_surface_points(df)
-    box = (np.array([0.0, 0.0, 1 / 60]), np.array([0.5, 0.5, 0.05]))
-    R = _yaw(np.array([0.0]))[0] @ UPRIGHT                          # CAD -Z, its front, towards -y: the room
-    on_board = Pose(np.array([2.0, 1.95, 1.2]) - R @ box[0], matrix_to_quat(R), np.ones(3)).matrix()
-    on_wall = Pose(np.array([2.0, 4.0, 1.2]) - R @ box[0], matrix_to_quat(R), np.ones(3)).matrix()
-    poses = [on_board, on_wall]
+    df, surface, box, poses = panel_on_board_and_on_wall()
     fits = fits_in_scan(scan, [surface], poses, [0, 0], structure=structure_voxels(scan))
     assert all(f.inlier_share > 0.9 for f in fits)
     assert fits[0].structure_share < 0.05 and fits[1].structure_share > 0.95
