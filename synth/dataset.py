@@ -259,22 +259,32 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- the dataset
-def build_library(out: Path, settings: SynthSettings) -> dict[str, list[CadModel]]:
+def _draw_model(args: tuple[str, int, int]) -> CadModel:
+    return make_model(*args)
+
+
+def build_library(out: Path, settings: SynthSettings, workers: int = 1) -> dict[str, list[CadModel]]:
     by_split: dict[str, list[CadModel]] = {s: [] for s in SPLITS}
     records = []
-    for fam in FAMILIES:
-        for i in range(settings.models_per_family):
-            m = make_model(fam.name, settings.seed, i)
-            split = model_split(i, settings.models_per_family)
-            by_split[split].append(m)
-            path = out / "shapenet" / m.catid / m.id_cad / "models" / "model_normalized.obj"
-            if not path.is_file():
-                with_tmp = path.with_name(path.name + ".tmp")
-                path.parent.mkdir(parents=True, exist_ok=True)
-                m.mesh.export(with_tmp, file_type="obj", include_normals=False, include_texture=False)
-                with_tmp.rename(path)
-            records.append({"catid_cad": m.catid, "id_cad": m.id_cad, "family": m.family, "style": m.style,
-                            "sym": m.sym, "split": split, "real_size_m": [float(v) for v in m.real_size]})
+    draws = [(fam.name, settings.seed, i) for fam in FAMILIES for i in range(settings.models_per_family)]
+    # Each model is drawn from its own seeded generator, so workers change only the time (the
+    # symmetry probe makes a 576-model library take about 90 s on one core).
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            models = list(pool.map(_draw_model, draws, chunksize=8))
+    else:
+        models = [make_model(*d) for d in draws]
+    for (_, _, i), m in zip(draws, models):
+        split = model_split(i, settings.models_per_family)
+        by_split[split].append(m)
+        path = out / "shapenet" / m.catid / m.id_cad / "models" / "model_normalized.obj"
+        if not path.is_file():
+            with_tmp = path.with_name(path.name + ".tmp")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            m.mesh.export(with_tmp, file_type="obj", include_normals=False, include_texture=False)
+            with_tmp.rename(path)
+        records.append({"catid_cad": m.catid, "id_cad": m.id_cad, "family": m.family, "style": m.style,
+                        "sym": m.sym, "split": split, "real_size_m": [float(v) for v in m.real_size]})
     write_json(out / "library.json", records, indent=1)
     return by_split
 
@@ -299,10 +309,11 @@ def make_dataset(out: str | Path, settings: SynthSettings, workers: int | None =
     out.mkdir(parents=True, exist_ok=True)
     write_json(marker, params, indent=1)
 
-    models = build_library(out, settings)
+    cores = max(1, workers or os.cpu_count() or 1)
+    models = build_library(out, settings, cores)
     splits = scene_splits(settings.scenes, settings.seed)
     todo = [i for i in range(settings.scenes) if not (out / "scans" / scene_id(i) / "scene.json").is_file()]
-    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    workers = min(cores, len(todo) or 1)
     bar = Progress(len(todo), "synth") if progress and todo else None
 
     def report(done):
