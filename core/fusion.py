@@ -124,7 +124,10 @@ def fuse(frames, camera: Camera, bounds_min: np.ndarray, bounds_max: np.ndarray,
         hi = np.clip(np.ceil((corners.max(0) - origin) / voxel).astype(int) + 1, 0, dims)
         if np.any(hi <= lo):
             continue
-        gx, gy, gz = np.meshgrid(*(ax[a:b] - np.float32(e) for ax, a, b, e in zip(axes, lo, hi, eye)), indexing="ij")
+        # The block's voxel centres relative to the eye, as three broadcast axes: each camera
+        # coordinate below is then two full-size additions instead of a meshgrid and five.
+        gx, gy, gz = (ax[a:b] - np.float32(e) for ax, a, b, e in zip(axes, lo, hi, eye))
+        gx, gy, gz = gx[:, None, None], gy[None, :, None], gz[None, None, :]
         Rf = R.astype(np.float32)
         x = gx * Rf[0, 0] + gy * Rf[1, 0] + gz * Rf[2, 0]
         y = gx * Rf[0, 1] + gy * Rf[1, 1] + gz * Rf[2, 1]
