@@ -339,6 +339,29 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
 
 
 # --------------------------------------------------------------------------- reading back
+def _read_shard(path: Path) -> tuple[np.ndarray, list[bytes], dict, float]:
+    """A shard's distinct crops, zlib-compressed (level 1) in first-seen order, each sample's
+    index among them, its other fields and its truncation."""
+    with np.load(path) as z:
+        distinct: dict[bytes, int] = {}
+        crop_of = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in z["crops"]], dtype=np.int32)
+        packed = [zlib.compress(raw, 1) for raw in distinct]
+        fields = {k: z[k] for k in ("cad_key", "kp_cad", "scale", "label", "kind")}
+        return crop_of, packed, fields, float(z["truncation"])
+
+
+def _read_in_order(paths: Sequence[Path], read, ahead: int):
+    """``read(path)`` for each path, ``ahead`` of them at a time in threads, yielded in order
+    (a bounded look-ahead: all shards' raw crops at once would not fit in memory)."""
+    with ThreadPoolExecutor(max_workers=ahead) as pool:
+        pending = [pool.submit(read, p) for p in paths[:ahead]]
+        for nxt in list(paths[ahead:]) + [None] * min(ahead, len(paths)):
+            result = pending.pop(0).result()
+            if nxt is not None:
+                pending.append(pool.submit(read, nxt))
+            yield result
+
+
 class SampleStore:
     """Every sample of one or several samples folders held in memory, so training can draw
     batches uniformly from all scans (and all CAD libraries) at once. A stream that reads a few
@@ -388,26 +411,21 @@ class SampleStore:
         held = 0
         bar = Progress(len(shards), "load samples") if progress else None
         parts: dict[str, list] = {k: [] for k in ("crop_index", "cad", "kp_cad", "scale", "label", "kind", "truncation")}
-        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:  # zlib releases the GIL
-            for path in shards:
-                with np.load(path) as z:
-                    crops = z["crops"]
-                    # Distinct crops in first-seen order: the dict's keys, numbered by its values.
-                    distinct: dict[bytes, int] = {}
-                    crop_of = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in crops], dtype=np.int32)
-                    parts["crop_index"].append(crop_of + len(self._crops))
-                    for packed in pool.map(lambda raw: zlib.compress(raw, 1), distinct):
-                        self._crops.append(packed)
-                        held += len(packed)
-                    if held / 2 ** 30 > max_gib:
-                        raise MemoryError(f"the samples need more than {max_gib} GiB in memory; "
-                                          "train on fewer scans or folders, or raise the limit")
-                    parts["cad"].append(np.array([index[str(k)] for k in z["cad_key"]], dtype=np.int32))
-                    for k in ("kp_cad", "scale", "label", "kind"):
-                        parts[k].append(z[k])
-                    parts["truncation"].append(np.full(len(crops), float(z["truncation"]), dtype=np.float32))
-                if bar:
-                    bar.update(note=f"{held / 2 ** 30:.2f} GiB held")
+        # Shards are read by all cores at once (zlib releases the GIL), a few ahead, and taken
+        # in order, so the crops are numbered as one reader would number them.
+        for crop_of, packed, fields, truncation in _read_in_order(shards, _read_shard, ahead=os.cpu_count() or 1):
+            parts["crop_index"].append(crop_of + len(self._crops))
+            self._crops += packed
+            held += sum(len(p) for p in packed)
+            if held / 2 ** 30 > max_gib:
+                raise MemoryError(f"the samples need more than {max_gib} GiB in memory; "
+                                  "train on fewer scans or folders, or raise the limit")
+            parts["cad"].append(np.array([index[str(k)] for k in fields.pop("cad_key")], dtype=np.int32))
+            for k, v in fields.items():
+                parts[k].append(v)
+            parts["truncation"].append(np.full(len(crop_of), truncation, dtype=np.float32))
+            if bar:
+                bar.update(note=f"{held / 2 ** 30:.2f} GiB held")
         for k, v in parts.items():
             setattr(self, k, np.concatenate(v))
         # Kept in float64, as iterate_samples computes them, so both give the very same targets.
