@@ -125,7 +125,7 @@ def fuse(frames, camera: Camera, bounds_min: np.ndarray, bounds_max: np.ndarray,
         if np.any(hi <= lo):
             continue
         # The block's voxel centres relative to the eye, as three broadcast axes: each camera
-        # coordinate below is then two full-size additions instead of a meshgrid and five.
+        # coordinate below then takes one full-size operation instead of five (and no meshgrid).
         gx, gy, gz = (ax[a:b] - np.float32(e) for ax, a, b, e in zip(axes, lo, hi, eye))
         gx, gy, gz = gx[:, None, None], gy[None, :, None], gz[None, None, :]
         Rf = R.astype(np.float32)
