@@ -25,3 +25,18 @@ def map_in_threads(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
         return [function(item) for item in items]
     with ThreadPoolExecutor(max_workers=workers) as pool:
         return list(pool.map(function, items))
+
+
+def imap_in_threads(function: Callable[[T], R], items: Iterable[T]):
+    """``function(item)`` for each item, yielded in order, with at most :func:`thread_count`
+    of them running or waiting at a time (a bounded look-ahead, where all results at once
+    would not fit in memory)."""
+    items = list(items)
+    ahead = thread_count()
+    with ThreadPoolExecutor(max_workers=ahead) as pool:
+        pending = [pool.submit(function, item) for item in items[:ahead]]
+        for nxt in items[ahead:] + [None] * min(ahead, len(items)):
+            result = pending.pop(0).result()
+            if nxt is not None:
+                pending.append(pool.submit(function, nxt))
+            yield result

@@ -32,7 +32,7 @@ import os
 import time
 import zlib
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +47,7 @@ from ..core.meshes import cad_box, load_cad_mesh
 from ..core.pipeline import load_cad_model
 from ..core.progress import Progress
 from ..core.scan_sdf import ScanSDF, load_dataset_scan_sdf
+from ..core.threads import imap_in_threads
 
 CROP = 63
 PADDED = 64
@@ -350,18 +351,6 @@ def _read_shard(path: Path) -> tuple[np.ndarray, list[bytes], dict, float]:
         return crop_of, packed, fields, float(z["truncation"])
 
 
-def _read_in_order(paths: Sequence[Path], read, ahead: int):
-    """``read(path)`` for each path, ``ahead`` of them at a time in threads, yielded in order
-    (a bounded look-ahead: all shards' raw crops at once would not fit in memory)."""
-    with ThreadPoolExecutor(max_workers=ahead) as pool:
-        pending = [pool.submit(read, p) for p in paths[:ahead]]
-        for nxt in list(paths[ahead:]) + [None] * min(ahead, len(paths)):
-            result = pending.pop(0).result()
-            if nxt is not None:
-                pending.append(pool.submit(read, nxt))
-            yield result
-
-
 class SampleStore:
     """Every sample of one or several samples folders held in memory, so training can draw
     batches uniformly from all scans (and all CAD libraries) at once. A stream that reads a few
@@ -411,9 +400,9 @@ class SampleStore:
         held = 0
         bar = Progress(len(shards), "load samples") if progress else None
         parts: dict[str, list] = {k: [] for k in ("crop_index", "cad", "kp_cad", "scale", "label", "kind", "truncation")}
-        # Shards are read by all cores at once (zlib releases the GIL), a few ahead, and taken
+        # Shards are read by the stage's threads at once (zlib releases the GIL), a few ahead, and taken
         # in order, so the crops are numbered as one reader would number them.
-        for crop_of, packed, fields, truncation in _read_in_order(shards, _read_shard, ahead=os.cpu_count() or 1):
+        for crop_of, packed, fields, truncation in imap_in_threads(_read_shard, shards):
             parts["crop_index"].append(crop_of + len(self._crops))
             self._crops += packed
             held += sum(len(p) for p in packed)

@@ -259,10 +259,6 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- the dataset
-def _draw_model(args: tuple[str, int, int]) -> CadModel:
-    return make_model(*args)
-
-
 def build_library(out: Path, settings: SynthSettings, workers: int = 1) -> dict[str, list[CadModel]]:
     by_split: dict[str, list[CadModel]] = {s: [] for s in SPLITS}
     records = []
@@ -271,7 +267,7 @@ def build_library(out: Path, settings: SynthSettings, workers: int = 1) -> dict[
     # symmetry probe makes a 576-model library take about 90 s on one core).
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            models = list(pool.map(_draw_model, draws, chunksize=8))
+            models = list(pool.map(make_model, *zip(*draws), chunksize=8))
     else:
         models = [make_model(*d) for d in draws]
     for (_, _, i), m in zip(draws, models):
