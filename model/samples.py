@@ -242,6 +242,21 @@ def _scan_samples(dataset_root: str, id_scan: str, cads: dict[str, CadInfo], poo
     }
 
 
+def _prepare_cad(job: tuple[str, str, str, str | Path | None]) -> tuple[CadInfo, np.ndarray, np.ndarray, np.ndarray]:
+    """One model of the pool: its surface samples and its field in both frames (module docstring)."""
+    import trimesh
+
+    key, path, sym, cache_dir = job
+    catid, id_cad = key.split("_", 1)
+    mesh = load_cad_mesh(path)
+    centre, _ = cad_box(mesh.vertices)
+    surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
+    # The field the pipeline feeds the network, from the pipeline's own loader.
+    in_cad = load_cad_model(path, catid, id_cad, cache_dir=cache_dir)
+    return (CadInfo(key, catid, sym, centre, surface), cached_distance_field(path, cache_dir), in_cad.df,
+            in_cad.to_cad)
+
+
 _WORKER: dict = {}
 
 
@@ -264,8 +279,6 @@ def _write_scan(dataset_root: str, out: str, id_scan: str, index: int) -> dict:
 def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str], settings: SampleSettings = SampleSettings(),
                  workers: int | None = None, progress: bool = True, cache_dir: str | Path | None = None) -> dict:
     """Write one shard per scan and ``cads.npz``; returns the report (also ``report.json``)."""
-    import trimesh
-
     started = time.perf_counter()
     data = Dataset(dataset_root)
     out = Path(out)
@@ -282,19 +295,13 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
     splits = {info[k][0] for k in used if k in info}
     pool = sorted(used | {e.key for e in library.entries() if e.key in info and info[e.key][0] in splits})
     sym_of = {k: v[1] for k, v in info.items()} | {m.key: m.sym for s in annotations.values() for m in s.models}
-    cads, dfs, centred_dfs, to_cads = {}, [], [], []
-    for key in pool:
-        catid, id_cad = key.split("_", 1)
-        path = library.get(catid, id_cad).path
-        mesh = load_cad_mesh(path)
-        centre, _ = cad_box(mesh.vertices)
-        surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
-        cads[key] = CadInfo(key, catid, sym_of.get(key, "__SYM_NONE"), centre, surface)
-        dfs.append(cached_distance_field(path, cache_dir))
-        # The field the pipeline feeds the network, from the pipeline's own loader.
-        in_cad = load_cad_model(path, catid, id_cad, cache_dir=cache_dir)
-        centred_dfs.append(in_cad.df)
-        to_cads.append(in_cad.to_cad)
+    workers = max(1, workers or os.cpu_count() or 1)
+    jobs = [(key, str(library.get(*key.split("_", 1)).path), sym_of.get(key, "__SYM_NONE"), cache_dir) for key in pool]
+    # Two distance fields per model when the cache is empty: a minute or more of one core per set.
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs)))) as ex:
+        prepared = list(ex.map(_prepare_cad, jobs, chunksize=4))
+    cads = {info.key: info for info, _, _, _ in prepared}
+    dfs, centred_dfs, to_cads = ([p[i] for p in prepared] for i in (1, 2, 3))
     with atomic_output(out / "cads.npz", "wb") as f:
         np.savez_compressed(f, keys=np.array(pool), dfs=np.stack(dfs).astype(np.float16),
                             syms=np.array([cads[k].sym for k in pool]),
@@ -303,7 +310,7 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
 
     bar = Progress(len(scan_ids), "samples") if progress else None
     results = []
-    workers = max(1, min(workers or os.cpu_count() or 1, len(scan_ids)))
+    workers = max(1, min(workers, len(scan_ids)))
     if workers == 1:
         _init(cads, pool, settings)
         for i, id_scan in enumerate(scan_ids):
