@@ -298,8 +298,11 @@ def make_samples(dataset_root: str | Path, out: str | Path, scan_ids: list[str],
     workers = max(1, workers or os.cpu_count() or 1)
     jobs = [(key, str(library.get(*key.split("_", 1)).path), sym_of.get(key, "__SYM_NONE"), cache_dir) for key in pool]
     # Two distance fields per model when the cache is empty: a minute or more of one core per set.
-    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs)))) as ex:
-        prepared = list(ex.map(_prepare_cad, jobs, chunksize=4))
+    if workers == 1 or len(jobs) <= 1:
+        prepared = [_prepare_cad(job) for job in jobs]
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
+            prepared = list(ex.map(_prepare_cad, jobs, chunksize=4))
     cads = {info.key: info for info, _, _, _ in prepared}
     dfs, centred_dfs, to_cads = ([p[i] for p in prepared] for i in (1, 2, 3))
     with atomic_output(out / "cads.npz", "wb") as f:
