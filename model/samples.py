@@ -253,8 +253,8 @@ def _prepare_cad(job: tuple[str, str, str, str | Path | None]) -> tuple[CadInfo,
     surface = trimesh.sample.sample_surface(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 4000, seed=0)[0]
     # The field the pipeline feeds the network, from the pipeline's own loader.
     in_cad = load_cad_model(path, catid, id_cad, cache_dir=cache_dir)
-    return (CadInfo(key, catid, sym, centre, surface), cached_distance_field(path, cache_dir), in_cad.df,
-            in_cad.to_cad)
+    return (CadInfo(key, catid, sym, centre, surface), cached_distance_field(path, cache_dir, cad_mesh=mesh),
+            in_cad.df, in_cad.to_cad)
 
 
 _WORKER: dict = {}
