@@ -27,7 +27,9 @@ class LossSwitches:
 
 
 def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor,
-                        switches: LossSwitches = LossSwitches()) -> dict[str, torch.Tensor]:
+                        switches: LossSwitches = LossSwitches(),
+                        positive_level: float = POSITIVE_LEVEL) -> dict[str, torch.Tensor]:
+    """``positive_level``: the target value above which a voxel has the BCE weight w(x) = 64."""
     positive = label > 0.5
     zero = out["compat_logit"].sum() * 0.0
     losses = {"heatmap": zero, "compat": zero, "scale": zero}
@@ -38,7 +40,7 @@ def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, l
         logits = out["heatmap_logits"] if "decoded" in out else out["heatmap_logits"][positive]
         logits = logits.flatten(1)
         target = heatmap[positive].flatten(1)
-        weight = torch.where(target > POSITIVE_LEVEL, POSITIVE_WEIGHT, 1.0)
+        weight = torch.where(target > positive_level, POSITIVE_WEIGHT, 1.0)
         bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="none").mean(1)
         dist = target / target.sum(1, keepdim=True).clamp_min(1e-6)
         nll = -(dist * F.log_softmax(logits, dim=1)).sum(1) / logits.shape[1]

@@ -16,6 +16,9 @@
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` and
   ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
+- ``--positive-level L``: the heatmap BCE weighs the target voxels above L 64 times (the paper's
+  w(x); default 0.05, the shipped weights'). Higher levels weigh fewer voxels near each keypoint
+  and give larger predicted blobs: more recall, less precision (measured in model/README.md).
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
@@ -38,7 +41,7 @@ import numpy as np
 import torch
 
 from ..core.progress import Progress
-from .losses import LossSwitches, correspondence_loss
+from .losses import POSITIVE_LEVEL, LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
 from .network import CONFIGS, CadDecoder, CorrespondenceNet
 from .samples import SampleStore, draw_stretch, iterate_samples
@@ -65,6 +68,7 @@ class TrainSettings:
     val_samples: int = 600
     max_minutes: float | None = None
     init: str | None = None       # weights file to start from (a second stage): no pre-training, a fresh optimiser
+    positive_level: float = POSITIVE_LEVEL  # heatmap target value above which the BCE weighs a voxel 64 times
     cad_frame: str = "centred"    # the CAD fields as the pipeline feeds them, or "file": where the files leave the models
 
 
@@ -221,6 +225,9 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     out = Path(out)
     if settings.config not in CONFIGS:
         raise ValueError(f"unknown network configuration {settings.config!r}; choose from {', '.join(CONFIGS)}")
+    if not 0.0 <= settings.positive_level < 1.0:
+        raise ValueError(f"positive level {settings.positive_level}: the heatmap targets lie in [0, 1], "
+                         "so give a level from 0 up to (not including) 1")
     checkpoint = out / "checkpoint.pt"
     # Checked before the samples load (minutes for several folders) and before the run folder
     # is made, so that a wrong --init fails at once and leaves no half-made run behind.
@@ -285,7 +292,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                 group["lr"] = _lr_at(step, settings)
             scan, cad, heat, scale, label = next(stream)
             pred = net(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
-            losses = correspondence_loss(pred, heat, scale, label, switches)
+            losses = correspondence_loss(pred, heat, scale, label, switches, settings.positive_level)
             opt.zero_grad()
             losses["total"].backward()
             opt.step()

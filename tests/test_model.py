@@ -92,6 +92,24 @@ def test_heatmap_and_scale_losses_are_masked_to_positives():
     assert none["heatmap"].item() == 0 and none["scale"].item() == 0 and none["compat"].item() > 0
 
 
+def test_the_positive_level_decides_which_target_voxels_the_bce_weighs_64_times():
+    heat = torch.zeros(1, 32, 32, 32)
+    heat[0, 5, 5, 5], heat[0, 9, 9, 9] = 1.0, 0.1  # a peak and a voxel of a Gaussian's tail
+    out = {"compat_logit": torch.zeros(1), "scale": torch.ones(1, 3),
+           "heatmap_logits": torch.zeros(1, 32, 32, 32, requires_grad=True)}
+
+    def gradient(level):
+        loss = correspondence_loss(out, heat, torch.ones(1, 3), torch.ones(1), positive_level=level)["heatmap"]
+        return torch.autograd.grad(loss, out["heatmap_logits"])[0][0]
+
+    # Only the BCE weight differs (the NLL term is the same): at logit 0 its gradient on a voxel is
+    # (0.5 - target) x weight / 32^3, so the tail voxel's weight drops from 64 to 1 and nothing else moves.
+    difference = gradient(0.05) - gradient(0.25)
+    assert float(difference[9, 9, 9]) == pytest.approx(63 * 0.4 / 32 ** 3, rel=1e-4)
+    difference[9, 9, 9] = 0
+    assert float(difference.abs().max()) < 1e-9
+
+
 def test_metrics_on_hand_made_predictions():
     m = CorrespondenceMetrics()
     logits = torch.full((3, 32, 32, 32), -10.0)
