@@ -50,7 +50,8 @@ extension: $(STAMP)
 # 40-scene dataset of clean scans (seed 23: the scenes' own surfaces, no sensor) and its training
 # samples (14 and 11 minutes on 2026-12-19, sharing the machine), and a third stage of 1000 steps
 # on the training samples of all four, from the second stage's weights, with the CAD fields
-# centred as the pipeline feeds them (15 minutes with loading the samples, 0.64 s a step). The
+# centred as the pipeline feeds them and the heatmap BCE weighing the target voxels above 0.12
+# (15 minutes with loading the samples, 0.64 s a step). The
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
@@ -75,7 +76,7 @@ weights: $(STAMP)
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
 		$(WEIGHTS_WORK)/train_samples_clean --val $(WEIGHTS_WORK)/val_samples \
 		--out $(WEIGHTS_WORK)/run4 --config small --steps 1000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
-		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt
+		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run4/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
