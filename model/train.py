@@ -17,8 +17,9 @@
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` and
   ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
 - ``--positive-level L``: the heatmap BCE weighs the target voxels above L 64 times (the paper's
-  w(x); default 0.05, the shipped weights'). Higher levels weigh fewer voxels near each keypoint
-  and give larger predicted blobs: more recall, less precision (measured in model/README.md).
+  w(x); default 0.05, the first two stages' of the shipped weights; their third: 0.12). A higher
+  level weighs a smaller ball around each keypoint and gives larger predicted blobs: more
+  recall, less precision (measured in model/README.md).
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
