@@ -51,7 +51,7 @@ extension: $(STAMP)
 # samples (14 and 11 minutes on 2026-12-19, sharing the machine), and a third stage of 1000 steps
 # on the training samples of all four, from the second stage's weights, with the CAD fields
 # centred as the pipeline feeds them and the heatmap BCE weighing the target voxels above 0.12
-# (15 minutes with loading the samples, 0.64 s a step). The
+# (21 minutes with loading the samples on 2026-12-21, about 0.56 s a step). The
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights

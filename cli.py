@@ -114,8 +114,7 @@ def _cmd_train(args) -> int:
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
-                             init=args.init, cad_frame=args.cad_frame,
-                             **({} if args.positive_level is None else {"positive_level": args.positive_level}))
+                             positive_level=args.positive_level, init=args.init, cad_frame=args.cad_frame)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
@@ -557,7 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-symmetry", action="store_true", help="ablation: targets without symmetric copies")
     p.add_argument("--no-compat", action="store_true", help="ablation: no compatibility loss")
     p.add_argument("--no-scale", action="store_true", help="ablation: no scale loss")
-    p.add_argument("--positive-level", type=float,
+    p.add_argument("--positive-level", type=float, default=0.05,
                    help="heatmap target value above which the BCE weighs a voxel 64 times (default 0.05)")
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
