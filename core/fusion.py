@@ -14,6 +14,7 @@ import trimesh
 
 VOXEL = 0.03        # metres, as the Scan2CAD release
 TRUNCATION = 0.15   # metres
+_SLAB = 16          # x-slices of a frame's voxel block fused at once
 
 
 @dataclass
@@ -118,42 +119,52 @@ def fuse(frames, camera: Camera, bounds_min: np.ndarray, bounds_max: np.ndarray,
     corners_cam = np.array([[sx * cx / f * z, sy * cy / f * z, z] for z in (camera.min_range, far)
                             for sx in (-1, 1) for sy in (-1, 1)])
     axes = [np.arange(n, dtype=np.float32) * voxel + o for n, o in zip(dims, origin.astype(np.float32))]
+    # Flat views: one index per voxel gathers and scatters faster than three.
+    flat_tsdf, flat_weight = tsdf.reshape(-1), weight.reshape(-1)
+    flat_colour = colour.reshape(-1, 3) if with_colour else None
+    flat_colour_weight = colour_weight.reshape(-1) if with_colour else None
     for depth, rgb, R, eye in frames:
         corners = corners_cam @ R.T + eye
         lo = np.clip(np.floor((corners.min(0) - origin) / voxel).astype(int), 0, dims)
         hi = np.clip(np.ceil((corners.max(0) - origin) / voxel).astype(int) + 1, 0, dims)
         if np.any(hi <= lo):
             continue
+        Rf = R.astype(np.float32)
         # The block's voxel centres relative to the eye, as three broadcast axes: each camera
         # coordinate below then takes one full-size operation instead of five (and no meshgrid).
-        gx, gy, gz = (ax[a:b] - np.float32(e) for ax, a, b, e in zip(axes, lo, hi, eye))
-        gx, gy, gz = gx[:, None, None], gy[None, :, None], gz[None, None, :]
-        Rf = R.astype(np.float32)
-        x = gx * Rf[0, 0] + gy * Rf[1, 0] + gz * Rf[2, 0]
-        y = gx * Rf[0, 1] + gy * Rf[1, 1] + gz * Rf[2, 1]
-        z = gx * Rf[0, 2] + gy * Rf[1, 2] + gz * Rf[2, 2]
-        front = z > camera.min_range
-        zs = np.where(front, z, np.float32(1))
-        u = np.floor(x / zs * f + cx).astype(np.int32)
-        v = np.floor(y / zs * f + cy).astype(np.int32)
-        inside = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-        sel = np.nonzero(inside)
-        uu, vv, zz = u[sel], v[sel], z[sel]
-        d = depth[vv, uu]
-        sdf = d - zz
-        ok = (d > 0) & (sdf > -truncation)
-        cells = tuple(c[ok] + o for c, o in zip(sel, lo))
-        sdf, uu, vv = np.minimum(sdf[ok], truncation), uu[ok], vv[ok]
-        w = weight[cells]
-        tsdf[cells] = (tsdf[cells] * w + sdf) / (w + 1)
-        weight[cells] = w + 1
-        if colour is None:
-            continue
-        near = np.abs(sdf) < 2 * voxel
-        cc = tuple(c[near] for c in cells)
-        cw = colour_weight[cc][:, None]
-        colour[cc] = (colour[cc] * cw + rgb[vv[near], uu[near]]) / (cw + 1)
-        colour_weight[cc] += 1
+        gy = (axes[1][lo[1]:hi[1]] - np.float32(eye[1]))[None, :, None]
+        gz = (axes[2][lo[2]:hi[2]] - np.float32(eye[2]))[None, None, :]
+        rows, cols = hi[1] - lo[1], hi[2] - lo[2]
+        # A few x-slices of the block at a time, so the temporaries stay in the CPU's cache.
+        for start in range(lo[0], hi[0], _SLAB):
+            gx = (axes[0][start:min(start + _SLAB, hi[0])] - np.float32(eye[0]))[:, None, None]
+            x = gx * Rf[0, 0] + gy * Rf[1, 0] + gz * Rf[2, 0]
+            y = gx * Rf[0, 1] + gy * Rf[1, 1] + gz * Rf[2, 1]
+            z = gx * Rf[0, 2] + gy * Rf[1, 2] + gz * Rf[2, 2]
+            front = z > camera.min_range
+            zs = np.where(front, z, np.float32(1))
+            u = np.floor(x / zs * f + cx).astype(np.int32)
+            v = np.floor(y / zs * f + cy).astype(np.int32)
+            inside = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+            sel = np.flatnonzero(inside)
+            uu, vv, zz = u.reshape(-1)[sel], v.reshape(-1)[sel], z.reshape(-1)[sel]
+            d = depth[vv, uu]
+            sdf = d - zz
+            ok = (d > 0) & (sdf > -truncation)
+            i, rest = np.divmod(sel[ok], rows * cols)
+            j, k = np.divmod(rest, cols)
+            cells = ((i + start) * dims[1] + (j + lo[1])) * dims[2] + (k + lo[2])
+            sdf, uu, vv = np.minimum(sdf[ok], truncation), uu[ok], vv[ok]
+            w = flat_weight[cells]
+            flat_tsdf[cells] = (flat_tsdf[cells] * w + sdf) / (w + 1)
+            flat_weight[cells] = w + 1
+            if colour is None:
+                continue
+            near = np.abs(sdf) < 2 * voxel
+            cc = cells[near]
+            cw = flat_colour_weight[cc][:, None]
+            flat_colour[cc] = (flat_colour[cc] * cw + rgb[vv[near], uu[near]]) / (cw + 1)
+            flat_colour_weight[cc] += 1
     return FusedVolume(tsdf, weight, colour, origin, voxel)
 
 

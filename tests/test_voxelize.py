@@ -297,3 +297,36 @@ def test_threaded_work_keeps_to_torchs_thread_budget():
         assert len({t for _, t in results}) == 2 and threading.get_ident() not in {t for _, t in results}
     finally:
         torch.set_num_threads(before)
+
+
+def test_fusion_of_a_wall_gives_the_signed_distance_to_it_where_the_views_saw_it():
+    from scan2cad.core.fusion import TRUNCATION, Camera, DepthRenderer, fuse, look_at
+
+    wall_x = 2.0
+    wall = trimesh.creation.box(extents=(0.02, 8.0, 8.0))
+    wall.apply_translation([wall_x + 0.01, 0.0, 1.0])
+    camera = Camera()
+    renderer = DepthRenderer(wall, camera)
+    # Two views along +x from different places, whose voxel blocks start inside the volume on
+    # every axis, at different corners.
+    frames = []
+    for eye in (np.array([0.6, -0.3, 0.9]), np.array([0.9, 0.4, 1.2])):
+        R = look_at(eye, eye + [1.0, 0.0, 0.0])
+        depth, _ = renderer.depth_and_normals(R, eye)
+        frames.append((depth.astype(np.float32), np.full((camera.height, camera.width, 3), 0.25, np.float32), R, eye))
+    volume = fuse(frames, camera, np.array([0.0, -4.0, -3.0]), np.array([3.0, 4.0, 4.0]))
+    centres = volume.origin + np.indices(volume.tsdf.shape).reshape(3, -1).T * volume.voxel
+    tsdf, weight = volume.tsdf.reshape(-1), volume.weight.reshape(-1)
+    seen = weight > 0
+    distance = wall_x - centres[:, 0]
+    # Looking straight at the wall, the projective distance is the distance along x, truncated.
+    assert np.abs(tsdf[seen] - np.minimum(distance[seen], TRUNCATION)).max() < 1e-4
+    assert distance[seen].min() > -TRUNCATION - volume.voxel       # nothing fused deep behind the wall
+    assert weight.max() == 2 and (weight == 1).any()               # both views overlap, and not everywhere
+    near = seen & (np.abs(distance) < 2 * volume.voxel)
+    assert near.any() and np.allclose(volume.colour.reshape(-1, 3)[near], 0.25)
+    # A voxel just in front of the wall, seen by both views, and one nobody saw.
+    in_front = np.argmin(np.abs(distance - 0.05) + np.linalg.norm(centres[:, 1:] - [0.0, 1.0], axis=1))
+    assert weight[in_front] == 2 and abs(tsdf[in_front] - distance[in_front]) < 1e-4
+    behind = np.argmin(np.abs(distance + 0.5) + np.linalg.norm(centres[:, 1:] - [0.0, 1.0], axis=1))
+    assert weight[behind] == 0
