@@ -14,9 +14,12 @@ the observed scan surface). Negatives come from random scan surface voxels with 
 CAD models, and from annotated keypoints with models of another class; positives to
 negatives are 1 : 2.
 
-Storage: one compressed shard per scan (``<id_scan>.npz``: crops quantised to int8 in
-units of truncation / 127, which keeps 1.2 mm steps), plus ``cads.npz`` with the distance
-fields of every model the shards refer to, so a DF is stored once, not per sample.
+Storage: one shard per scan (``<id_scan>.npz``: crops quantised to int8 in units of
+truncation / 127, which keeps 1.2 mm steps; each distinct crop once, zlib-compressed on its
+own, as :class:`SampleStore` holds it, so loading copies bytes instead of inflating every
+sample's crop and deflating the distinct ones again), plus ``cads.npz`` with the distance
+fields of every model the shards refer to, so a DF is stored once, not per sample. Shards
+of the layout before (every sample's crop in one deflated array, ``crops``) read the same.
 :class:`SampleStore` holds them in memory (compressed) for training, from one folder or
 several; :func:`iterate_samples` streams them back for evaluation.
 
@@ -173,6 +176,17 @@ def dequantise(codes: np.ndarray, truncation: float) -> np.ndarray:
     return codes.astype(np.float32) * np.float32(truncation / QUANT)
 
 
+def _pack_crops(crops: np.ndarray) -> dict[str, np.ndarray]:
+    """A shard's crops as stored: each distinct one once, zlib-compressed (level 1), in
+    first-seen order, concatenated (``crop_bytes``, ``crop_ends``), and each sample's index
+    among them (``crop_index``). A keypoint's crop is shared by its positive and negative pairs."""
+    distinct: dict[bytes, int] = {}
+    crop_index = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in crops], dtype=np.int32)
+    packed = [zlib.compress(raw, 1) for raw in distinct]
+    return {"crop_index": crop_index, "crop_bytes": np.frombuffer(b"".join(packed), dtype=np.uint8),
+            "crop_ends": np.cumsum([len(b) for b in packed], dtype=np.int64)}
+
+
 # --------------------------------------------------------------------------- one scan
 @dataclass
 class CadInfo:
@@ -231,7 +245,7 @@ def _scan_samples(dataset_root: str, id_scan: str, cads: dict[str, CadInfo], poo
         crops[i] = quantise(scan_crop(scan, row[0]), scan.truncation)
     nan3 = np.full(3, np.nan)
     return {
-        "crops": crops,
+        **_pack_crops(crops),
         "centre": np.array([r[0] for r in rows], dtype=np.float32).reshape(n, 3),
         "cad_key": np.array([r[1] for r in rows]),
         "kp_cad": np.array([r[2] if r[2] is not None else nan3 for r in rows], dtype=np.float32).reshape(n, 3),
@@ -269,7 +283,7 @@ def _write_scan(dataset_root: str, out: str, id_scan: str, index: int) -> dict:
     arrays = _scan_samples(dataset_root, id_scan, _WORKER["cads"], _WORKER["pool_keys"], _WORKER["settings"], index)
     path = Path(out) / f"{id_scan}.npz"
     with atomic_output(path, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        np.savez(f, **arrays)  # the crops are compressed already, the rest is small
     return {"id_scan": id_scan, "samples": int(len(arrays["label"])), "bytes": path.stat().st_size,
             "kinds": np.bincount(arrays["kind"], minlength=len(KINDS)).tolist(),
             "seconds": time.perf_counter() - started}
@@ -350,13 +364,26 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
 
 
 # --------------------------------------------------------------------------- reading back
+def _distinct_crops(shard: np.lib.npyio.NpzFile) -> tuple[np.ndarray, list[bytes]]:
+    """Each sample's index among the shard's distinct crops, and those crops as stored."""
+    if "crops" in shard.files:  # the layout before: every sample's crop, the array deflated whole
+        packed = _pack_crops(shard["crops"])
+    else:
+        packed = {k: shard[k] for k in ("crop_index", "crop_bytes", "crop_ends")}
+    data, ends = packed["crop_bytes"].tobytes(), packed["crop_ends"]
+    starts = np.concatenate([[0], ends[:-1]])
+    return packed["crop_index"], [data[a:b] for a, b in zip(starts, ends)]
+
+
+def _unpack_crop(packed: bytes) -> np.ndarray:
+    return np.frombuffer(zlib.decompress(packed), dtype=np.int8).reshape((PADDED,) * 3)
+
+
 def _read_shard(path: Path) -> tuple[np.ndarray, list[bytes], dict, float]:
     """A shard's distinct crops, zlib-compressed (level 1) in first-seen order, each sample's
     index among them, its other fields and its truncation."""
     with np.load(path) as z:
-        distinct: dict[bytes, int] = {}
-        crop_of = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in z["crops"]], dtype=np.int32)
-        packed = [zlib.compress(raw, 1) for raw in distinct]
+        crop_of, packed = _distinct_crops(z)
         fields = {k: z[k] for k in ("cad_key", "kp_cad", "scale", "label", "kind")}
         return crop_of, packed, fields, float(z["truncation"])
 
@@ -369,8 +396,10 @@ class SampleStore:
 
     Each distinct crop is kept once, zlib-compressed (level 1): about 50 KiB where the raw int8
     crop takes 256 KiB, and a keypoint's crop is shared by its positive and negative pairs. So
-    a 60-scene dataset's 41,421 training samples take 1.35 GiB instead of 10.1 (loaded in 77 s
-    to 100 s on 2 cores), and a crop decompresses in under a millisecond, in the prefetch thread."""
+    a 60-scene dataset's 41,421 training samples take 1.35 GiB instead of 10.1, and a crop
+    decompresses in under a millisecond, in the prefetch thread. The shards hold the crops that
+    way, so loading one is copying its bytes (``docs/BENCHMARKS.md``: 0.03 times the time of
+    inflating every sample's crop and deflating the distinct ones, as shards were read before)."""
 
     def __init__(self, folders: str | Path | Sequence[str | Path], max_gib: float = 16.0, progress: bool = False,
                  cad_frame: str = "centred"):
@@ -439,7 +468,7 @@ class SampleStore:
 
     def crop(self, i: int) -> np.ndarray:
         """Sample ``i``'s scan crop as stored (int8, 64^3)."""
-        return np.frombuffer(zlib.decompress(self._crops[self.crop_index[i]]), dtype=np.int8).reshape((PADDED,) * 3)
+        return _unpack_crop(self._crops[self.crop_index[i]])
 
     def surface_extent(self, c: int) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) DF voxel coordinates of CAD model ``c``'s surface (voxels within one of it)."""
@@ -483,7 +512,10 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
         loaded = []
         for path in shards[start:start + buffer_shards]:
             with np.load(path) as z:
-                loaded.append({k: z[k] for k in z.files})
+                d = {k: z[k] for k in z.files if k not in ("crop_index", "crop_bytes", "crop_ends")}
+                if "crops" not in d:
+                    d["crop_of"], d["packed"] = _distinct_crops(z)
+                loaded.append(d)
         order = [(s, i) for s, d in enumerate(loaded) for i in range(len(d["label"]))]
         if shuffle:
             order = [order[j] for j in rng.permutation(len(order))]
@@ -498,6 +530,7 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
             scale = _map_scales(to_cad[c][None], d["scale"][i][None])[0]
             heat = (heatmap_target(kp_cad, sym, centres[c]) if label
                     else np.zeros((DF_DIM,) * 3, dtype=np.float32))
-            yield {"scan": dequantise(d["crops"][i], float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
+            crop = d["crops"][i] if "crops" in d else _unpack_crop(d["packed"][d["crop_of"][i]])
+            yield {"scan": dequantise(crop, float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
                    "scale": np.nan_to_num(scale).astype(np.float32), "label": label, "kind": int(d["kind"][i]),
                    "cad_key": keys[c]}

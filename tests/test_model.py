@@ -315,6 +315,36 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert any(line.split()[:1] == [name.split()[0]] for line in proc.stdout.splitlines() for name in per_class)
 
 
+def test_shards_keep_each_distinct_crop_once_and_shards_of_the_layout_before_read_the_same(tiny_samples, tmp_path):
+    import zlib
+
+    from scan2cad.model.samples import iterate_samples
+
+    folder = tiny_samples / "samples"
+    shard = next(p for p in sorted(folder.glob("*.npz")) if p.name != "cads.npz")
+    with np.load(shard) as z:
+        fields = {k: z[k] for k in z.files}
+    index, ends = fields["crop_index"], fields["crop_ends"]
+    # A keypoint's crop pairs with several models, and is stored once for all of them.
+    assert len(ends) == index.max() + 1 < len(index)
+    starts = np.concatenate([[0], ends[:-1]])
+    distinct = [np.frombuffer(zlib.decompress(fields["crop_bytes"][a:b].tobytes()), dtype=np.int8)
+                for a, b in zip(starts, ends)]
+    assert len({d.tobytes() for d in distinct}) == len(distinct)
+    # The layout before: every sample's crop in one deflated array.
+    old = tmp_path / "old"
+    shutil.copytree(folder, old)
+    crops = np.stack([distinct[i].reshape(64, 64, 64) for i in index])
+    rest = {k: v for k, v in fields.items() if k not in ("crop_index", "crop_bytes", "crop_ends")}
+    np.savez_compressed(old / shard.name, crops=crops, **rest)
+    a, b = SampleStore(folder), SampleStore(old)
+    assert a._crops == b._crops and np.array_equal(a.crop_index, b.crop_index) and np.array_equal(a.label, b.label)
+    for x, y in zip(iterate_samples(folder, shuffle=False), iterate_samples(old, shuffle=False)):
+        assert np.array_equal(x["scan"], y["scan"]) and x["cad_key"] == y["cad_key"]
+        assert np.array_equal(x["heatmap"], y["heatmap"])
+    assert np.array_equal(a.crop(len(index) - 1), crops[-1])  # the store numbers the first shard's samples first
+
+
 def test_samples_give_the_cad_fields_the_pipeline_feeds_the_network(tiny_samples, tmp_path):
     from scan2cad.core.cad_df import cad_to_df_grid
     from scan2cad.core.datasets import Dataset
