@@ -38,8 +38,10 @@ PLATFORMS ?= linux-x64
 extension: $(STAMP)
 	$(BIN)/scan2cad extension --out dist $(foreach p,$(PLATFORMS),--platform $(p))
 
-# The shipped network weights (model/weights/), from nothing, in about 2.5 to 3 hours on 2
-# cores: a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
+# The shipped network weights (model/weights/), from nothing, in about 2 to 2.5 hours on 2
+# cores (2 h 30 min in a rerun of 2026-12-20; its nine data commands took 39 minutes instead
+# of 63 when run again on 2026-12-21 with faster fusion, CAD fields and sample shards, the same
+# bits; the step timings below are older): a 60-scene synthetic dataset (CAD library seed 1, 48 models per family), its training
 # and validation samples (21 minutes together on 2026-12-17, partly sharing the machine), a
 # training run of 7000 steps with stretched CAD copies (0.60 s a step alone on the 2026-12-17
 # host, about 70 minutes; the 2-core host's speed varies between days), then two more 60-scene
