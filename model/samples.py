@@ -176,13 +176,18 @@ def dequantise(codes: np.ndarray, truncation: float) -> np.ndarray:
     return codes.astype(np.float32) * np.float32(truncation / QUANT)
 
 
-def _pack_crops(crops: np.ndarray) -> dict[str, np.ndarray]:
-    """A shard's crops as stored: each distinct one once, zlib-compressed (level 1), in
-    first-seen order, concatenated (``crop_bytes``, ``crop_ends``), and each sample's index
-    among them (``crop_index``). A keypoint's crop is shared by its positive and negative pairs."""
+def _compress_distinct(crops: np.ndarray) -> tuple[np.ndarray, list[bytes]]:
+    """Each crop's index among the distinct ones, and those zlib-compressed (level 1) in
+    first-seen order. A keypoint's crop is shared by its positive and negative pairs."""
     distinct: dict[bytes, int] = {}
     crop_index = np.array([distinct.setdefault(c.tobytes(), len(distinct)) for c in crops], dtype=np.int32)
-    packed = [zlib.compress(raw, 1) for raw in distinct]
+    return crop_index, [zlib.compress(raw, 1) for raw in distinct]
+
+
+def _pack_crops(crops: np.ndarray) -> dict[str, np.ndarray]:
+    """A shard's crops as stored: the distinct ones concatenated (``crop_bytes``, ``crop_ends``)
+    and each sample's index among them (``crop_index``)."""
+    crop_index, packed = _compress_distinct(crops)
     return {"crop_index": crop_index, "crop_bytes": np.frombuffer(b"".join(packed), dtype=np.uint8),
             "crop_ends": np.cumsum([len(b) for b in packed], dtype=np.int64)}
 
@@ -367,12 +372,10 @@ def _library_info(data: Dataset) -> dict[str, tuple[str, str]]:
 def _distinct_crops(shard: np.lib.npyio.NpzFile) -> tuple[np.ndarray, list[bytes]]:
     """Each sample's index among the shard's distinct crops, and those crops as stored."""
     if "crops" in shard.files:  # the layout before: every sample's crop, the array deflated whole
-        packed = _pack_crops(shard["crops"])
-    else:
-        packed = {k: shard[k] for k in ("crop_index", "crop_bytes", "crop_ends")}
-    data, ends = packed["crop_bytes"].tobytes(), packed["crop_ends"]
+        return _compress_distinct(shard["crops"])
+    data, ends = shard["crop_bytes"].tobytes(), shard["crop_ends"]
     starts = np.concatenate([[0], ends[:-1]])
-    return packed["crop_index"], [data[a:b] for a, b in zip(starts, ends)]
+    return shard["crop_index"], [data[a:b] for a, b in zip(starts, ends)]
 
 
 def _unpack_crop(packed: bytes) -> np.ndarray:
