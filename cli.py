@@ -496,7 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models-per-family", type=int, default=24,
                    help="CAD models drawn per family, split 70/15/15 into train/val/test (default 24)")
     p.add_argument("--frames", type=int, default=200, help="depth frames per scan (default 200)")
-    p.add_argument("--kinds", help="comma-separated room kinds (office, meeting, living, bedroom, dining, bathroom)")
+    p.add_argument("--kinds", help="comma-separated room kinds (office, meeting, living, bedroom, dining, bathroom; default all "
+                        "six), or single: one model alone on a bare floor")
     p.add_argument("--max-objects", type=int, default=30, help="most annotated objects per room (default 30)")
     p.add_argument("--no-vox", action="store_true", help="do not write the fused SDF volumes (.vox)")
     p.add_argument("--scan-style", choices=["sensor", "clean"], default="sensor",

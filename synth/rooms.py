@@ -6,6 +6,8 @@ follow simple rules of real rooms: storage and sofas against walls, chairs aroun
 facing tables, displays and lamps on tables and cabinets, bins and plants near walls and
 in corners, identical chairs in rows; objects rest on their support and their footprints
 never overlap. Unannotated clutter (boxes, books, a rug) is added to make the scan harder.
+One more kind, "single", is not in the default mix: one model set alone on a bare floor (no
+walls), as a user scans a single piece of furniture.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ class Room:
     placements: list[Placement] = field(default_factory=list)
     clutter: list[trimesh.Trimesh] = field(default_factory=list)
     kind: str = ""
+    walled: bool = True  # False: a bare floor; walls() still outlines it for the camera's path
 
     @property
     def bounds(self) -> np.ndarray:
@@ -111,6 +114,9 @@ def overlaps(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
 
 # --------------------------------------------------------------------------- the room
 def make_shell(rng, kind: str) -> Room:
+    if kind == "single":
+        side = rng.uniform(3.0, 5.0)
+        return Room([(0.0, 0.0, side, side)], rng.uniform(2.4, 3.2), ceiling=False, kind=kind, walled=False)
     small = kind == "bathroom"
     w = rng.uniform(2.6, 4.0) if small else rng.uniform(3.5, 9.0)
     d = rng.uniform(2.4, 3.5) if small else rng.uniform(3.0, min(8.0, w + 2))
@@ -130,7 +136,7 @@ def shell_mesh(room: Room) -> trimesh.Trimesh:
         parts.append(trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False))
         if room.ceiling:
             parts.append(trimesh.Trimesh(v + [0, 0, room.height], [[0, 2, 1], [0, 3, 2]], process=False))
-    for a, b, _ in room.walls():
+    for a, b, _ in room.walls() if room.walled else []:
         v = np.array([[a[0], a[1], 0], [b[0], b[1], 0], [b[0], b[1], room.height], [a[0], a[1], room.height]])
         parts.append(trimesh.Trimesh(v, [[0, 2, 1], [0, 3, 2]], process=False))  # (top - a) x (b - a) points inwards
     return trimesh.util.concatenate(parts)
@@ -283,6 +289,7 @@ def in_quad(p, quad, margin: float = 0.0) -> bool:
 
 # --------------------------------------------------------------------------- room kinds
 ROOM_KINDS = {"office": 0.25, "meeting": 0.15, "living": 0.2, "bedroom": 0.15, "dining": 0.15, "bathroom": 0.1}
+OTHER_KINDS = {"single": 0.15}  # chosen only by name (--kinds), never in the default mix
 
 
 class ModelPool:
@@ -404,6 +411,14 @@ def furnish(room: Room, pool: ModelPool, rng, max_objects: int = 30) -> Room:
         wall("trash bin", int(rng.integers(1, 3)))
         if rng.random() < 0.4:
             lay.corner(pool.pick("plant"), "plant")
+    elif kind == "single":  # any family, turned freely, near the middle of the floor; nothing else
+        family = str(rng.choice(sorted(pool.by_family)))
+        (x0, y0), (x1, y1) = room.bounds
+        centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+        for _ in range(10):
+            if lay.try_floor(pool.pick(family), rng.uniform(0, 2 * np.pi), centre + rng.uniform(-0.3, 0.3, 2), role=family):
+                break
+        return room
     elif kind == "bathroom":
         wall("bathtub", 1)
         wall("cabinet", int(rng.integers(1, 3)))
@@ -453,10 +468,11 @@ def add_clutter(room: Room, lay: Layout, rng):
 
 
 def make_room(models: list[CadModel], rng, kind: str | None = None, max_objects: int = 30) -> Room:
-    """A furnished room drawn from the given CAD models; at least 4 objects when the models allow."""
+    """A furnished room drawn from the given CAD models; at least 4 objects when the models allow
+    (one for a single-model floor)."""
     for _ in range(20):
         k = kind or rng.choice(list(ROOM_KINDS), p=list(ROOM_KINDS.values()))
         room = furnish(make_shell(rng, k), ModelPool(models, rng), rng, max_objects)
-        if len(room.placements) >= 4:
+        if len(room.placements) >= (1 if k == "single" else 4):
             return room
     return room

@@ -18,7 +18,7 @@ from scan2cad.core.voxels import read_voxel_grid
 from scan2cad.synth import dataset as synth_dataset
 from scan2cad.synth.cad_library import FAMILIES, SYMMETRY_TOLERANCE, make_model, rotation_deviation
 from scan2cad.synth.dataset import SynthSettings, make_dataset
-from scan2cad.synth.rooms import make_room, overlaps
+from scan2cad.synth.rooms import make_room, overlaps, shell_mesh
 
 TINY = dict(scenes=2, seed=3, models_per_family=3, frames=30, image_width=96)
 
@@ -120,6 +120,28 @@ def test_rooms_are_plausible():
         for i, p in enumerate(floor):
             for q in floor[i + 1:]:
                 assert not overlaps(p.footprint, q.footprint, 0.0)
+
+
+def test_single_kind_sets_one_model_on_a_bare_floor(tmp_path):
+    models = [make_model(f.name, 1, i) for f in FAMILIES for i in range(3)]
+    families = set()
+    for k in range(12):
+        room = make_room(models, np.random.default_rng(k), kind="single")
+        assert len(room.placements) == 1 and not room.clutter
+        p = room.placements[0]
+        families.add(p.model.family)
+        assert room.contains(p.footprint).all() and _lowest(p) == pytest.approx(0.0, abs=1e-6)
+        assert np.allclose(shell_mesh(room).vertices[:, 2], 0.0), "a floor, no walls"
+    assert len(families) >= 5
+    # The simulated sensor walks around it as in a room (its path does not need walls to look at).
+    make_dataset(tmp_path / "single", SynthSettings(**{**TINY, "kinds": ["single"]}), workers=1, progress=False)
+    data = Dataset(tmp_path / "single")
+    assert len(data.annotations()) == TINY["scenes"]
+    for id_scan, annotation in data.annotations().items():
+        assert len(annotation.models) == 1
+        v = np.asarray(load_scan_mesh(data.scan_mesh_path(id_scan)).vertices)
+        raised = v[v[:, 2] > 0.05]
+        assert len(raised) and (np.ptp(raised[:, :2], 0) < np.ptp(v[:, :2], 0) - 0.5).all(), "no wall at the floor's edge"
 
 
 def _lowest(p):
