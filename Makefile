@@ -50,10 +50,13 @@ extension: $(STAMP)
 # samples of all three libraries at once, from the first stage's weights at half the learning
 # rate (0.73 s a step on a slow hour of the host, 22 minutes with loading the samples), then a
 # 40-scene dataset of clean scans (seed 23: the scenes' own surfaces, no sensor) and its training
-# samples (14 and 11 minutes on 2026-12-19, sharing the machine), and a third stage of 1000 steps
-# on the training samples of all four, from the second stage's weights, with the CAD fields
-# centred as the pipeline feeds them and the heatmap BCE weighing the target voxels above 0.12
-# (21 minutes with loading the samples on 2026-12-21, about 0.56 s a step). The
+# samples (14 and 11 minutes on 2026-12-19, sharing the machine), then 120 clean floors each
+# holding one model alone (seed 41, --kinds single) and their training samples (4 min 39 s and
+# 2 min 40 s on 2026-12-21), and a third stage of 2000 steps on the training samples of all
+# five, from the second stage's weights, with the CAD fields centred as the pipeline feeds them
+# and the heatmap BCE weighing the target voxels above 0.12 (13 min 21 s with loading the
+# samples on 2026-12-21, about 0.38 s a step; about 2 h 20 min in all by the sum of the steps
+# measured on that host, not one run). The
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
@@ -75,9 +78,12 @@ weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data_clean --scenes 40 --seed 23 --models-per-family 48 --no-vox \
 		--scan-style clean
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data_clean --out $(WEIGHTS_WORK)/train_samples_clean --split train
+	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data_single --scenes 120 --seed 41 --models-per-family 48 --no-vox \
+		--scan-style clean --kinds single
+	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data_single --out $(WEIGHTS_WORK)/train_samples_single --split train
 	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
-		$(WEIGHTS_WORK)/train_samples_clean --val $(WEIGHTS_WORK)/val_samples \
-		--out $(WEIGHTS_WORK)/run4 --config small --steps 1000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
+		$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
+		--out $(WEIGHTS_WORK)/run4 --config small --steps 2000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
 		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run4/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
