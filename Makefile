@@ -55,7 +55,7 @@ extension: $(STAMP)
 # 2 min 40 s on 2026-12-21), and a third stage of 2000 steps on the training samples of all
 # five, from the second stage's weights, with the CAD fields centred as the pipeline feeds them
 # and the heatmap BCE weighing the target voxels above 0.12 (13 min 21 s with loading the
-# samples on 2026-12-21, about 0.38 s a step; about 2 h 20 min in all by the sum of the steps
+# samples on 2026-12-21, about 0.38 s a step; about 2 h 15 min in all by the sum of the steps
 # measured on that host, not one run). The
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
