@@ -42,7 +42,7 @@ from ..core.progress import Progress
 from ..core.scan_sdf import ScanSDF, scan_sdf_from_mesh
 from ..core.voxels import VoxelGrid, write_voxel_grid
 from .cad_library import FAMILIES, CadModel, make_model
-from .rooms import OTHER_KINDS, ROOM_KINDS, Room, make_room, shell_mesh
+from .rooms import ALL_KINDS, ROOM_KINDS, Room, make_room, shell_mesh
 from .scanning import Camera, SceneGeometry, scan_room
 
 SPLITS = ("train", "val", "test")
@@ -70,9 +70,9 @@ class SynthSettings:
             raise ValueError(f"--models-per-family must be at least 3 (one per split), got {self.models_per_family}")
         if self.frames < 10:
             raise ValueError(f"--frames must be at least 10, got {self.frames}")
-        unknown = [k for k in self.kinds if k not in ROOM_KINDS and k not in OTHER_KINDS]
+        unknown = [k for k in self.kinds if k not in ALL_KINDS]
         if unknown or not self.kinds:
-            raise ValueError(f"unknown room kinds {unknown}; choose from {', '.join([*ROOM_KINDS, *OTHER_KINDS])}")
+            raise ValueError(f"unknown room kinds {unknown}; choose from {', '.join(ALL_KINDS)}")
         if self.scan_style not in SCAN_STYLES:
             raise ValueError(f"unknown scan style {self.scan_style!r}; choose from {', '.join(SCAN_STYLES)}")
         if not 4 <= self.max_objects <= 60:
@@ -213,7 +213,7 @@ def generate_scene(out: str, index: int, split: str, settings: dict) -> dict:
     id_scan = scene_id(index)
     started = time.perf_counter()
     kinds = list(s.kinds)
-    weights = np.array([{**ROOM_KINDS, **OTHER_KINDS}[k] for k in kinds])
+    weights = np.array([ALL_KINDS[k] for k in kinds])
     room = make_room(_WORKER_MODELS[split], rng, kind=str(rng.choice(kinds, p=weights / weights.sum())),
                      max_objects=s.max_objects)
     geometry = scene_geometry(room, rng)

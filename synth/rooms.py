@@ -290,6 +290,7 @@ def in_quad(p, quad, margin: float = 0.0) -> bool:
 # --------------------------------------------------------------------------- room kinds
 ROOM_KINDS = {"office": 0.25, "meeting": 0.15, "living": 0.2, "bedroom": 0.15, "dining": 0.15, "bathroom": 0.1}
 OTHER_KINDS = {"single": 0.15}  # chosen only by name (--kinds), never in the default mix
+ALL_KINDS = {**ROOM_KINDS, **OTHER_KINDS}  # every kind --kinds accepts, with its weight in a mix
 
 
 class ModelPool:
