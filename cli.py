@@ -129,9 +129,11 @@ def _cmd_eval_correspondences(args) -> int:
         raise ValueError("give --data DATASET (validation samples are built from it) or --samples FOLDER")
     folder = args.samples or validation_samples(args.data, args.split)
     figures = evaluate_correspondences(folder, args.weights, limit=args.limit, cad_frame=args.cad_frame)
+    compat = ("compatibility not trained" if figures["compat_accuracy"] is None else
+              f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %)")
+    scale = "-" if figures["scale_error_percent"] is None else f"{figures['scale_error_percent']:.1f} %"
     print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} %, "
-          f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %), "
-          f"scale error {figures['scale_error_percent']:.1f} %")
+          f"{compat}, scale error {scale}")
     for name, f in figures["per_class"].items():
         ap = "-" if f["compat_ap"] is None else f"{f['compat_ap']:.3f}"
         print(f"  {name:10s} {f['n_samples']:6d} samples ({f['n_positive']:5d} positive): heatmap F1 "

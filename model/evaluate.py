@@ -27,7 +27,7 @@ def _add_batch(net, metrics: CorrespondenceMetrics, per_class: dict[str, Corresp
     metrics.add(out, heatmap, scale, label)
     for name in sorted(set(classes)):
         rows = torch.tensor([i for i, c in enumerate(classes) if c == name])
-        per_class.setdefault(name, CorrespondenceMetrics()).add(
+        per_class.setdefault(name, CorrespondenceMetrics(metrics.compatibility, metrics.scale)).add(
             {k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
 
 
@@ -55,7 +55,8 @@ def evaluate_correspondences(samples: str | Path, weights: str | Path | None = N
     with one of its models), which shows the classes the network does not carry to unseen models."""
     net, info = load_weights(weights)
     net = inference_copy(net)
-    metrics = CorrespondenceMetrics()
+    trained = info.get("settings", {})
+    metrics = CorrespondenceMetrics(trained.get("compat", True), trained.get("scale", True))
     per_class: dict[str, CorrespondenceMetrics] = {}
     items, classes = [], []
     for i, s in enumerate(iterate_samples(samples, shuffle=False, cad_frame=cad_frame)):
@@ -70,8 +71,9 @@ def evaluate_correspondences(samples: str | Path, weights: str | Path | None = N
         _add_batch(net, metrics, per_class, items, classes)
     summary = metrics.summary()
     summary["per_class"] = {name: m.summary() for name, m in sorted(per_class.items())}
-    precision, recall = metrics.precision_recall()
-    idx = np.linspace(0, len(precision) - 1, min(50, len(precision))).astype(int)
-    summary["pr_curve"] = {"precision": precision[idx].tolist(), "recall": recall[idx].tolist()}
+    if metrics.compatibility:
+        precision, recall = metrics.precision_recall()
+        idx = np.linspace(0, len(precision) - 1, min(50, len(precision))).astype(int)
+        summary["pr_curve"] = {"precision": precision[idx].tolist(), "recall": recall[idx].tolist()}
     summary["weights_info"] = {k: v for k, v in info.items() if k != "settings"}
     return summary

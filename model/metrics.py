@@ -3,7 +3,9 @@
 - Heatmap F1: voxel-wise, against the blurred target, both thresholded at 0.5 (the
   prediction is sigmoid(S)); a pair the compatibility head rejects (p < 0.5) predicts an
   empty heatmap, as the pipeline never decodes it. Counts are summed over all samples, so
-  negatives (two thirds of them) can only add false positives.
+  negatives (two thirds of them) can only add false positives. A network trained without the
+  compatibility loss (the "-CP" ablation) has no score to reject with: every pair is decoded,
+  and its compatibility figures are None (its scale error too, without the scale loss).
 - Compatibility: precision-recall over the scores and average precision (the area under
   the stepwise PR curve).
 - Scale: the mean of |s / s_gt - 1| over positives (percent).
@@ -15,7 +17,10 @@ import torch
 
 
 class CorrespondenceMetrics:
-    def __init__(self):
+    def __init__(self, compatibility: bool = True, scale: bool = True):
+        """``compatibility``, ``scale``: whether the network's heads were trained (the ablations
+        train without them); an untrained compatibility head rejects nothing."""
+        self.compatibility, self.scale = compatibility, scale
         self.tp = self.fp = self.fn = 0
         self.scores: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
@@ -24,7 +29,8 @@ class CorrespondenceMetrics:
     @torch.no_grad()
     def add(self, out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor) -> None:
         prob = torch.sigmoid(out["compat_logit"])
-        pred = (torch.sigmoid(out["heatmap_logits"]) >= 0.5) & (prob >= 0.5)[:, None, None, None]
+        accepted = prob >= 0.5 if self.compatibility else torch.ones_like(prob, dtype=torch.bool)
+        pred = (torch.sigmoid(out["heatmap_logits"]) >= 0.5) & accepted[:, None, None, None]
         target = (heatmap >= 0.5) & (label > 0.5)[:, None, None, None]
         self.tp += int((pred & target).sum())
         self.fp += int((pred & ~target).sum())
@@ -49,11 +55,13 @@ class CorrespondenceMetrics:
         precision, recall = self.precision_recall()
         labels = np.concatenate(self.labels) > 0.5
         # Without a positive there is nothing to rank (a class of CAD models no val scene holds).
-        ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if labels.any() else None
+        ranked = labels.any() and self.compatibility
+        ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if ranked else None
         f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
         scores = np.concatenate(self.scores)
         return {"heatmap_f1": f1, "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
                 "heatmap_recall": self.tp / max(self.tp + self.fn, 1), "compat_ap": ap,
-                "compat_accuracy": float(np.mean((scores >= 0.5) == labels)),
-                "scale_error_percent": float(np.mean(np.concatenate(self.scale_errors))) if self.scale_errors else None,
+                "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
+                "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
+                                        if self.scale_errors and self.scale else None),
                 "n_samples": int(len(labels)), "n_positive": int(labels.sum())}

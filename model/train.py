@@ -177,9 +177,9 @@ def validation_batches(folder: Path, count: int, batch: int = 32, cad_frame: str
 
 
 @torch.no_grad()
-def evaluate_batches(net: CorrespondenceNet, batches) -> dict:
+def evaluate_batches(net: CorrespondenceNet, batches, settings: TrainSettings = TrainSettings()) -> dict:
     net.eval()
-    metrics = CorrespondenceMetrics()
+    metrics = CorrespondenceMetrics(settings.compat, settings.scale)
     for scan, cad, heat, scale, label in batches:
         metrics.add(net(scan, cad), heat, scale, label)
     return metrics.summary()
@@ -305,7 +305,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                 bar.update(10 if step % 10 == 0 else step % 10, note=f"loss {losses['total'].item():.3f}")
             out_of_time = settings.max_minutes is not None and elapsed > 60 * settings.max_minutes
             if val and (step % settings.validate_every == 0 or step == settings.steps or out_of_time):
-                figures = evaluate_batches(net, val)
+                figures = evaluate_batches(net, val, settings)
                 _append_val(out / "val_log.csv", step, figures)
                 log(f"step {step}: {json.dumps(figures)}")
             if step % settings.checkpoint_every == 0 or step == settings.steps or out_of_time:
@@ -339,7 +339,8 @@ def _append_val(path: Path, step: int, figures: dict) -> None:
         keys = ["heatmap_f1", "compat_ap", "compat_accuracy", "scale_error_percent"]
         if new:
             writer.writerow(["step", *keys])
-        writer.writerow([step, *(figures[k] for k in keys)])
+        # A figure the ablation does not train (its head is untrained) is an empty cell.
+        writer.writerow([step, *("" if figures[k] is None else figures[k] for k in keys)])
 
 
 def _save_checkpoint(path: Path, net, opt, step: int, elapsed: float, settings: TrainSettings) -> None:
@@ -366,6 +367,8 @@ def plot_curves(run: Path) -> Path | None:
     window = max(1, len(rows) // 50)
     for key in ("loss", "heatmap", "compat", "scale"):
         values = np.array([float(r[key]) for r in rows])
+        if not values.any():  # a loss the ablation switched off
+            continue
         smooth = np.convolve(values, np.ones(window) / window, mode="valid")
         axes[0].plot(steps[window - 1:], smooth, label=key)
     axes[0].set_yscale("log")
@@ -377,7 +380,8 @@ def plot_curves(run: Path) -> Path | None:
         vrows = list(csv.DictReader(open(val)))
         vs = [int(r["step"]) for r in vrows]
         axes[1].plot(vs, [float(r["heatmap_f1"]) for r in vrows], "o-", label="heatmap F1")
-        axes[1].plot(vs, [float(r["compat_ap"]) for r in vrows], "o-", label="compatibility AP")
+        if all(r["compat_ap"] for r in vrows):
+            axes[1].plot(vs, [float(r["compat_ap"]) for r in vrows], "o-", label="compatibility AP")
         axes[1].set_ylim(0, 1)
         axes[1].legend()
     axes[1].set_xlabel("step")

@@ -10,7 +10,7 @@ import torch
 
 from scan2cad.model import weights as weights_io
 from scan2cad.model.inference import Predictor, otsu_threshold
-from scan2cad.model.losses import correspondence_loss
+from scan2cad.model.losses import LossSwitches, correspondence_loss
 from scan2cad.model.metrics import CorrespondenceMetrics
 from scan2cad.model.network import CONFIGS, CorrespondenceNet, heatmap_from_logits, inference_copy, multiply_adds
 from scan2cad.model.samples import SampleStore, draw_stretch, stretch_cad
@@ -129,6 +129,50 @@ def test_metrics_on_hand_made_predictions():
     m3 = CorrespondenceMetrics()  # negatives only: nothing to rank
     m3.add(out, heat, torch.full((3, 3), 2.0), torch.zeros(3))
     assert m3.summary()["compat_ap"] is None and m3.summary()["scale_error_percent"] is None
+
+    # A network trained without the compatibility loss (the -CP ablation) rejects nothing: the
+    # pair the score would reject counts too, and there is no score to rank or to be accurate with.
+    no_cp = CorrespondenceMetrics(compatibility=False, scale=False)
+    out["heatmap_logits"][2, 5, 5, 5] = 10.0  # the rejected negative now predicts one voxel
+    no_cp.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
+    s = no_cp.summary()
+    assert (no_cp.tp, no_cp.fp, no_cp.fn) == (1, 3, 1) and s["heatmap_f1"] == pytest.approx(2 / 6)
+    assert s["compat_ap"] is None and s["compat_accuracy"] is None and s["scale_error_percent"] is None
+
+
+def test_the_ablation_switches_take_their_terms_out_of_the_gradient():
+    torch.manual_seed(0)
+    net = CorrespondenceNet(CONFIGS["small"])
+    scan, cad, heat, scale, label = _batch()
+
+    def gradients(switches):
+        net.zero_grad(set_to_none=True)
+        correspondence_loss(net(scan, cad), heat, scale, label, switches)["total"].backward()
+        return {name: 0.0 if p.grad is None else float(p.grad.abs().sum()) for name, p in net.named_parameters()}
+
+    def head(grads, prefix):
+        return sum(v for k, v in grads.items() if k.startswith(prefix))
+
+    full = gradients(LossSwitches())
+    ablated = gradients(LossSwitches(compat=False, scale=False))
+    assert head(full, "compatibility.") > 0 and head(full, "scale.") > 0
+    assert head(ablated, "compatibility.") == 0 and head(ablated, "scale.") == 0
+    assert head(ablated, "decoder.") == pytest.approx(head(full, "decoder."), rel=1e-5)  # the heatmap term alone
+
+
+def test_training_without_symmetry_targets_one_of_the_symmetric_points(tiny_samples):
+    store = SampleStore(tiny_samples / "samples")
+    symmetric = [i for i in np.flatnonzero(store.label > 0) if store.syms[int(store.cad[i])] != "__SYM_NONE"]
+    assert symmetric, "the fixture holds a positive of a rotation-symmetric model"
+    i = int(symmetric[0])
+
+    def peaks(heat):  # the tops of the Gaussians: the target point and its copies
+        from scipy.ndimage import maximum_filter
+        return int(((heat == maximum_filter(heat, size=3)) & (heat > 0.5)).sum())
+
+    with_copies, without = store.sample(i)["heatmap"], store.sample(i, symmetric=False)["heatmap"]
+    assert peaks(without) == 1 and peaks(with_copies) > 1
+    assert without.max() == pytest.approx(with_copies.max()) and np.all(with_copies >= without - 1e-6)
 
 
 def test_otsu_splits_two_groups():
@@ -313,6 +357,15 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert sum(f["n_positive"] for f in per_class.values()) == data["n_positive"]
     assert all((f["compat_ap"] is None) == (f["n_positive"] == 0) for f in per_class.values())
     assert any(line.split()[:1] == [name.split()[0]] for line in proc.stdout.splitlines() for name in per_class)
+
+    # Weights trained without the compatibility loss are scored on every pair, with no AP.
+    weights_io.save_weights(tmp_path / "no_cp.pt", net, {"settings": {"compat": False, "scale": True}})
+    proc = subprocess.run([sys.executable, "-m", "scan2cad", "eval-correspondences", "--samples",
+                           str(tiny_samples / "samples"), "--weights", str(tmp_path / "no_cp.pt"), "--json", str(out),
+                           "--limit", "40"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["compat_ap"] is None and "pr_curve" not in data and "compatibility not trained" in proc.stdout
 
 
 def test_shards_keep_each_distinct_crop_once_and_shards_of_the_layout_before_read_the_same(tiny_samples, tmp_path):
