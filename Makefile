@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT := out/demo
 
-.PHONY: demo test extension weights ranker clean
+.PHONY: demo test extension weights ranker ablations clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "Python 3.11 is needed (the bpy module exists only for it): make PYTHON=python3.11 ...")'
@@ -89,6 +89,27 @@ weights: $(STAMP)
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
 	cp $(WEIGHTS_WORK)/run4/curves.png model/weights/training_curves_stage3.png
+
+# The paper's Table 1 ablations on our data, after make weights (its samples and second stage):
+# the third stage as shipped but 1000 steps long, then without symmetric targets, without the
+# scale loss, without the compatibility loss (every pair scored) and without all three, each
+# evaluated on the validation samples ($(ABLATION_WORK)/NAME.json). 64 minutes for the five on
+# 2 cores; the figures of 2026-12-21 are in model/README.md ("Ablations").
+ABLATION_WORK ?= build/ablations
+define ablation
+	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
+		$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
+		--out $(ABLATION_WORK)/$(1) --config small --steps 1000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
+		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12 $(2)
+	$(BIN)/scan2cad eval-correspondences --samples $(WEIGHTS_WORK)/val_samples \
+		--weights $(ABLATION_WORK)/$(1)/weights.pt --json $(ABLATION_WORK)/$(1).json
+endef
+ablations: $(STAMP)
+	$(call ablation,full,)
+	$(call ablation,no_symmetry,--no-symmetry)
+	$(call ablation,no_scale,--no-scale)
+	$(call ablation,no_compatibility,--no-compat)
+	$(call ablation,none,--no-symmetry --no-scale --no-compat)
 
 # Pruning's learned candidate ranker (core/candidate_ranker.json), from the shipped weights in
 # about 25 minutes on 2 cores: two sets of 24 synthetic rooms (CAD libraries seed 19 and 7, no
