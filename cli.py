@@ -557,7 +557,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrain-steps", type=int, default=300, help="CAD auto-encoder pre-training steps (0: none)")
     p.add_argument("--freeze-pretrained", action="store_true", help="freeze the pre-trained CAD encoder blocks")
     p.add_argument("--no-symmetry", action="store_true", help="ablation: targets without symmetric copies")
-    p.add_argument("--no-compat", action="store_true", help="ablation: no compatibility loss (eval-correspondences then scores every pair)")
+    p.add_argument("--no-compat", action="store_true",
+                   help="ablation: no compatibility loss (eval-correspondences then scores every pair)")
     p.add_argument("--no-scale", action="store_true", help="ablation: no scale loss")
     p.add_argument("--positive-level", type=float, default=0.05,
                    help="heatmap target value above which the BCE weighs a voxel 64 times (default 0.05)")

@@ -177,9 +177,10 @@ def validation_batches(folder: Path, count: int, batch: int = 32, cad_frame: str
 
 
 @torch.no_grad()
-def evaluate_batches(net: CorrespondenceNet, batches, settings: TrainSettings = TrainSettings()) -> dict:
+def evaluate_batches(net: CorrespondenceNet, batches, compatibility: bool = True, scale: bool = True) -> dict:
+    """The figures over validation batches; ``compatibility`` / ``scale``: whether those heads were trained."""
     net.eval()
-    metrics = CorrespondenceMetrics(settings.compat, settings.scale)
+    metrics = CorrespondenceMetrics(compatibility, scale)
     for scan, cad, heat, scale, label in batches:
         metrics.add(net(scan, cad), heat, scale, label)
     return metrics.summary()
@@ -305,7 +306,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                 bar.update(10 if step % 10 == 0 else step % 10, note=f"loss {losses['total'].item():.3f}")
             out_of_time = settings.max_minutes is not None and elapsed > 60 * settings.max_minutes
             if val and (step % settings.validate_every == 0 or step == settings.steps or out_of_time):
-                figures = evaluate_batches(net, val, settings)
+                figures = evaluate_batches(net, val, settings.compat, settings.scale)
                 _append_val(out / "val_log.csv", step, figures)
                 log(f"step {step}: {json.dumps(figures)}")
             if step % settings.checkpoint_every == 0 or step == settings.steps or out_of_time:
