@@ -60,6 +60,11 @@ extension: $(STAMP)
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
+# The third stage's data and settings, but for its --out and --steps (make ablations runs it too).
+THIRD_STAGE = --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
+	$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
+	--config small --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 --validate-every 1000 \
+	--init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
@@ -81,10 +86,7 @@ weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data_single --scenes 120 --seed 41 --models-per-family 48 --no-vox \
 		--scan-style clean --kinds single
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data_single --out $(WEIGHTS_WORK)/train_samples_single --split train
-	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
-		$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
-		--out $(WEIGHTS_WORK)/run4 --config small --steps 2000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
-		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12
+	$(BIN)/scan2cad train $(THIRD_STAGE) --out $(WEIGHTS_WORK)/run4 --steps 2000
 	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run4/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
@@ -97,10 +99,7 @@ weights: $(STAMP)
 # 2 cores; the figures of 2026-12-21 are in model/README.md ("Ablations").
 ABLATION_WORK ?= build/ablations
 define ablation
-	$(BIN)/scan2cad train --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
-		$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
-		--out $(ABLATION_WORK)/$(1) --config small --steps 1000 --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 \
-		--validate-every 1000 --init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12 $(2)
+	$(BIN)/scan2cad train $(THIRD_STAGE) --out $(ABLATION_WORK)/$(1) --steps 1000 $(2)
 	$(BIN)/scan2cad eval-correspondences --samples $(WEIGHTS_WORK)/val_samples \
 		--weights $(ABLATION_WORK)/$(1)/weights.pt --json $(ABLATION_WORK)/$(1).json
 endef
