@@ -114,7 +114,8 @@ def _cmd_train(args) -> int:
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
-                             positive_level=args.positive_level, init=args.init, cad_frame=args.cad_frame)
+                             positive_level=args.positive_level, dice=args.dice, init=args.init,
+                             cad_frame=args.cad_frame)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
@@ -562,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-scale", action="store_true", help="ablation: no scale loss")
     p.add_argument("--positive-level", type=float, default=0.05,
                    help="heatmap target value above which the BCE weighs a voxel 64 times (default 0.05)")
+    p.add_argument("--dice", type=float, default=0.0,
+                   help="weight of a soft Dice term (the heatmap's soft F1 at 0.5) added to the heatmap loss "
+                        "(default 0: the paper's BCE and NLL alone)")
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")

@@ -15,6 +15,11 @@ from torch.nn import functional as F
 POSITIVE_WEIGHT = 64.0   # w(x) on target voxels above POSITIVE_LEVEL
 NLL_WEIGHT = 64.0        # v
 POSITIVE_LEVEL = 0.05    # target voxels counted as positive (within about 5 voxels of a keypoint)
+TARGET_LEVEL = 0.5       # the blurred target's voxels the F1 counts as the correspondence (model/metrics.py)
+# The Dice term scores sigmoid(DICE_SHARPNESS x S): with sigmoid(S) itself the many background
+# voxels' small values outweigh the blob (on the shipped weights' heatmaps of 64 validation
+# positives a soft F1 of 0.12 against the F1 of 0.34 at 0.5; 0.28 with the sharpness of 4).
+DICE_SHARPNESS = 4.0
 WEIGHTS = {"heatmap": 1.0, "compat": 0.1, "scale": 0.2}
 
 
@@ -28,8 +33,15 @@ class LossSwitches:
 
 def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor,
                         switches: LossSwitches = LossSwitches(),
-                        positive_level: float = POSITIVE_LEVEL) -> dict[str, torch.Tensor]:
-    """``positive_level``: the target value above which a voxel has the BCE weight w(x) = 64."""
+                        positive_level: float = POSITIVE_LEVEL, dice: float = 0.0) -> dict[str, torch.Tensor]:
+    """``positive_level``: the target value above which a voxel has the BCE weight w(x) = 64.
+    ``dice``: the weight of a soft Dice term (one minus the soft F1 of sigmoid(4 S) against the
+    target voxels at 0.5, over all the batch's positives at once) added to the heatmap loss.
+
+    Why a Dice term: the BCE drives each voxel's sigmoid to its expected target value, so where
+    the network is unsure of the place by a voxel or two the blob's values fall under 0.5 and
+    the F1, counted at 0.5, finds nothing (model/README.md, "Where the F1 is lost"); the soft
+    Dice term is that F1 made differentiable."""
     positive = label > 0.5
     zero = out["compat_logit"].sum() * 0.0
     losses = {"heatmap": zero, "compat": zero, "scale": zero}
@@ -45,6 +57,10 @@ def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, l
         dist = target / target.sum(1, keepdim=True).clamp_min(1e-6)
         nll = -(dist * F.log_softmax(logits, dim=1)).sum(1) / logits.shape[1]
         losses["heatmap"] = (bce + NLL_WEIGHT * nll).mean()
+        if dice:
+            prob, hit = torch.sigmoid(DICE_SHARPNESS * logits), (target >= TARGET_LEVEL).float()
+            soft_f1 = 2 * (prob * hit).sum() / (prob.sum() + hit.sum()).clamp_min(1e-6)
+            losses["heatmap"] = losses["heatmap"] + dice * (1 - soft_f1)
         if switches.scale:
             losses["scale"] = F.mse_loss(out["scale"][positive], scale[positive])
     if switches.compat:

@@ -20,6 +20,8 @@
   w(x); default 0.05, the first two stages' of the shipped weights; their third: 0.12). A higher
   level weighs a smaller ball around each keypoint and gives larger predicted blobs: more
   recall, less precision (measured in model/README.md).
+- ``--dice W`` adds W times a soft Dice term to the heatmap loss (one minus the soft F1 of the
+  sharpened sigmoid against the target voxels the F1 counts; ``model/losses.py``); default 0.
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
@@ -70,6 +72,7 @@ class TrainSettings:
     max_minutes: float | None = None
     init: str | None = None       # weights file to start from (a second stage): no pre-training, a fresh optimiser
     positive_level: float = POSITIVE_LEVEL  # heatmap target value above which the BCE weighs a voxel 64 times
+    dice: float = 0.0             # weight of the soft Dice term in the heatmap loss (0: the paper's loss alone)
     cad_frame: str = "centred"    # the CAD fields as the pipeline feeds them, or "file": where the files leave the models
 
 
@@ -227,6 +230,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     out = Path(out)
     if settings.config not in CONFIGS:
         raise ValueError(f"unknown network configuration {settings.config!r}; choose from {', '.join(CONFIGS)}")
+    if settings.dice < 0:
+        raise ValueError(f"Dice weight {settings.dice}: give 0 (none) or a positive weight")
     if not 0.0 <= settings.positive_level < 1.0:
         raise ValueError(f"positive level {settings.positive_level}: the heatmap targets lie in [0, 1], "
                          "so give a level from 0 up to (not including) 1")
@@ -294,7 +299,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                 group["lr"] = _lr_at(step, settings)
             scan, cad, heat, scale, label = next(stream)
             pred = net(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
-            losses = correspondence_loss(pred, heat, scale, label, switches, settings.positive_level)
+            losses = correspondence_loss(pred, heat, scale, label, switches, settings.positive_level,
+                                          settings.dice)
             opt.zero_grad()
             losses["total"].backward()
             opt.step()

@@ -110,6 +110,33 @@ def test_the_positive_level_decides_which_target_voxels_the_bce_weighs_64_times(
     assert float(difference.abs().max()) < 1e-9
 
 
+def test_the_dice_term_is_one_minus_the_sharpened_soft_f1_over_the_batch_positives():
+    heat = torch.zeros(3, 32, 32, 32)
+    heat[:, 4:7, 4:7, 4:7] = 1.0
+    heat[:, 3, 4:7, 4:7] = 0.4  # a blurred rim under the F1's level of 0.5: not a target voxel
+    label = torch.tensor([1.0, 1.0, 0.0])
+    logits = torch.full((3, 32, 32, 32), -30.0)
+    logits[0, 4:7, 4:7, 4:7] = 2.0           # the first positive on its target
+    logits[1, 20:23, 4:7, 4:7] = 1.0         # the second elsewhere, weakly on its target
+    logits[1, 4:7, 4:7, 4:7] = -2.0
+    logits[:2, 3, 4:7, 4:7] = 0.0            # both at one half on the rim
+    logits[2] = 5.0                          # the negative's heatmap does not count
+    logits.requires_grad_(True)
+    out = {"compat_logit": torch.zeros(3), "scale": torch.ones(3, 3), "heatmap_logits": logits}
+    plain = correspondence_loss(out, heat, torch.ones(3, 3), label)["heatmap"]
+    with_dice = correspondence_loss(out, heat, torch.ones(3, 3), label, dice=0.5)["heatmap"]
+    # Pooled over both positives, as the F1 pools its counts: 27 target voxels each.
+    s1, s2, s3 = (torch.sigmoid(torch.tensor(4 * x)).item() for x in (2.0, 1.0, -2.0))
+    soft_f1 = 2 * 27 * (s1 + s3) / (27 * (s1 + s2 + s3) + 2 * 9 * 0.5 + 54)
+    assert (with_dice - plain).item() == pytest.approx(0.5 * (1 - soft_f1), abs=1e-5)
+    gradient = torch.autograd.grad(with_dice - plain, logits)[0]
+    assert gradient[0, 5, 5, 5] < 0 and gradient[1, 5, 5, 5] < 0  # target voxels pushed up
+    assert gradient[1, 21, 5, 5] > 0 and gradient[0, 3, 5, 5] > 0  # the wrong place and the rim down
+    assert gradient[2].abs().max() == 0
+    with pytest.raises(ValueError, match="Dice weight"):
+        train("unused", "unused", TrainSettings(dice=-1.0))
+
+
 def test_metrics_on_hand_made_predictions():
     m = CorrespondenceMetrics()
     logits = torch.full((3, 32, 32, 32), -10.0)
