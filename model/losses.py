@@ -15,7 +15,7 @@ from torch.nn import functional as F
 POSITIVE_WEIGHT = 64.0   # w(x) on target voxels above POSITIVE_LEVEL
 NLL_WEIGHT = 64.0        # v
 POSITIVE_LEVEL = 0.05    # target voxels counted as positive (within about 5 voxels of a keypoint)
-TARGET_LEVEL = 0.5       # the blurred target's voxels the F1 counts as the correspondence (model/metrics.py)
+TARGET_LEVEL = 0.5       # the blurred target's voxels the F1 counts as the correspondence (model/metrics.py uses it)
 # The Dice term scores sigmoid(DICE_SHARPNESS x S): with sigmoid(S) itself the many background
 # voxels' small values outweigh the blob (on the shipped weights' heatmaps of 64 validation
 # positives a soft F1 of 0.12 against the F1 of 0.34 at 0.5; 0.28 with the sharpness of 4).

@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .losses import TARGET_LEVEL
+
 
 class CorrespondenceMetrics:
     def __init__(self, compatibility: bool = True, scale: bool = True):
@@ -31,7 +33,7 @@ class CorrespondenceMetrics:
         prob = torch.sigmoid(out["compat_logit"])
         accepted = prob >= 0.5 if self.compatibility else torch.ones_like(prob, dtype=torch.bool)
         pred = (torch.sigmoid(out["heatmap_logits"]) >= 0.5) & accepted[:, None, None, None]
-        target = (heatmap >= 0.5) & (label > 0.5)[:, None, None, None]
+        target = (heatmap >= TARGET_LEVEL) & (label > 0.5)[:, None, None, None]
         self.tp += int((pred & target).sum())
         self.fp += int((pred & ~target).sum())
         self.fn += int((~pred & target).sum())
