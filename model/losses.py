@@ -12,10 +12,11 @@ from dataclasses import dataclass
 import torch
 from torch.nn import functional as F
 
+from .metrics import TARGET_LEVEL
+
 POSITIVE_WEIGHT = 64.0   # w(x) on target voxels above POSITIVE_LEVEL
 NLL_WEIGHT = 64.0        # v
 POSITIVE_LEVEL = 0.05    # target voxels counted as positive (within about 5 voxels of a keypoint)
-TARGET_LEVEL = 0.5       # the blurred target's voxels the F1 counts as the correspondence (model/metrics.py uses it)
 # The Dice term scores sigmoid(DICE_SHARPNESS x S): with sigmoid(S) itself the many background
 # voxels' small values outweigh the blob (on the shipped weights' heatmaps of 64 validation
 # positives a soft F1 of 0.12 against the F1 of 0.34 at 0.5; 0.28 with the sharpness of 4).
@@ -35,8 +36,9 @@ def correspondence_loss(out: dict, heatmap: torch.Tensor, scale: torch.Tensor, l
                         switches: LossSwitches = LossSwitches(),
                         positive_level: float = POSITIVE_LEVEL, dice: float = 0.0) -> dict[str, torch.Tensor]:
     """``positive_level``: the target value above which a voxel has the BCE weight w(x) = 64.
-    ``dice``: the weight of a soft Dice term (one minus the soft F1 of sigmoid(4 S) against the
-    target voxels at 0.5, over all the batch's positives at once) added to the heatmap loss.
+    ``dice``: the weight of a soft Dice term (one minus the soft F1 of the sigmoid sharpened by
+    DICE_SHARPNESS against the target voxels the F1 counts, over all the batch's positives at
+    once) added to the heatmap loss, and logged within it.
 
     Why a Dice term: the BCE drives each voxel's sigmoid to its expected target value, so where
     the network is unsure of the place by a voxel or two the blob's values fall under 0.5 and

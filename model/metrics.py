@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .losses import TARGET_LEVEL
+TARGET_LEVEL = 0.5  # the blurred target's voxels the F1 counts as the correspondence (the Dice loss term too)
 
 
 class CorrespondenceMetrics:
