@@ -114,7 +114,8 @@ def _cmd_train(args) -> int:
                              freeze_pretrained=args.freeze_pretrained,
                              symmetry=not args.no_symmetry, compat=not args.no_compat, scale=not args.no_scale,
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
-                             positive_level=args.positive_level, dice=args.dice, init=args.init,
+                             positive_level=args.positive_level, dice=args.dice, decoder_only=args.decoder_only,
+                             init=args.init,
                              cad_frame=args.cad_frame)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
@@ -566,6 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dice", type=float, default=0.0,
                    help="weight of a soft Dice term (the heatmap's soft F1 at 0.5) added to the heatmap loss "
                         "(default 0: the paper's BCE and NLL alone)")
+    p.add_argument("--decoder-only", action="store_true",
+                   help="train only the heatmap decoder of the --init weights; the encoders and the compatibility "
+                        "and scale heads stay as they are")
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")

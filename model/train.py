@@ -22,6 +22,10 @@
   recall, less precision (measured in model/README.md).
 - ``--dice W`` adds W times a soft Dice term to the heatmap loss (one minus the soft F1 of the
   sharpened sigmoid against the target voxels the F1 counts; ``model/losses.py``); default 0.
+- ``--decoder-only`` (with ``--init``) trains the heatmap decoder alone: the encoders, the
+  bottleneck and the compatibility and scale heads, their BatchNorm statistics too, stay as the
+  weights gave them, so a heatmap loss can be changed without moving the compatibility scores
+  that pruning and its ranker were fit to (the shipped fourth stage, ``--dice 1``).
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
@@ -73,11 +77,24 @@ class TrainSettings:
     init: str | None = None       # weights file to start from (a second stage): no pre-training, a fresh optimiser
     positive_level: float = POSITIVE_LEVEL  # heatmap target value above which the BCE weighs a voxel 64 times
     dice: float = 0.0             # weight of the soft Dice term in the heatmap loss (0: the paper's loss alone)
+    decoder_only: bool = False    # train the heatmap decoder alone, the rest as --init gave it
     cad_frame: str = "centred"    # the CAD fields as the pipeline feeds them, or "file": where the files leave the models
 
 
 # Settings that runs made before they existed ran with, where that differs from today's default.
 _BEFORE_THE_SETTING = {"cad_frame": "file"}
+
+# What --decoder-only leaves as --init gave it: all but the heatmap decoder.
+_OUTSIDE_THE_DECODER = ("scan_encoder", "cad_encoder", "bottleneck", "compatibility", "scale")
+
+
+def _train_mode(net: CorrespondenceNet, settings: TrainSettings) -> None:
+    """Training mode, but for the modules a decoder-only run keeps: in eval mode their
+    BatchNorm layers neither update their statistics nor normalise by the batch's."""
+    net.train()
+    if settings.decoder_only:
+        for name in _OUTSIDE_THE_DECODER:
+            getattr(net, name).eval()
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
@@ -235,6 +252,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     if not 0.0 <= settings.positive_level < 1.0:
         raise ValueError(f"positive level {settings.positive_level}: the heatmap targets lie in [0, 1], "
                          "so give a level from 0 up to (not including) 1")
+    if settings.decoder_only and not settings.init:
+        raise ValueError("--decoder-only trains the heatmap decoder of trained weights: give them with --init")
     checkpoint = out / "checkpoint.pt"
     # Checked before the samples load (minutes for several folders) and before the run folder
     # is made, so that a wrong --init fails at once and leaves no half-made run behind.
@@ -275,6 +294,9 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     if settings.freeze_pretrained:
         for p in net.cad_encoder.layers[:2].parameters():
             p.requires_grad_(False)
+    if settings.decoder_only:
+        for name in _OUTSIDE_THE_DECODER:
+            getattr(net, name).requires_grad_(False)
     opt = _make_optimizer(net, settings)
     if checkpoint.is_file():
         opt.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["optimizer"])
@@ -294,7 +316,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         if new_log:
             writer.writerow(["step", "lr", "loss", "heatmap", "compat", "scale", "seconds"])
         while step < settings.steps:
-            net.train()
+            _train_mode(net, settings)
             for group in opt.param_groups:
                 group["lr"] = _lr_at(step, settings)
             scan, cad, heat, scale, label = next(stream)

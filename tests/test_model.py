@@ -262,6 +262,26 @@ def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_sam
     assert not (tiny_samples / "stage2_paper").exists()  # a wrong --init leaves no half-made run folder
 
 
+def test_a_decoder_only_stage_moves_the_decoder_and_nothing_else(tiny_samples):
+    first = tiny_samples / "before_decoder_stage"
+    train(tiny_samples / "samples", first, TrainSettings(steps=2, batch=4, pretrain_steps=0), progress=False)
+    run = tiny_samples / "decoder_stage"
+    train(tiny_samples / "samples", run, TrainSettings(steps=3, batch=4, positives=2, dice=1.0, decoder_only=True,
+                                                       init=str(first / "weights.pt")), progress=False)
+    before, _ = weights_io.load_weights(first / "weights.pt")
+    after, _ = weights_io.load_weights(run / "weights.pt")
+    decoder_moved = False
+    for (k, x), (_, y) in zip(before.state_dict().items(), after.state_dict().items()):
+        if k.startswith("decoder."):
+            decoder_moved |= not torch.equal(x, y)
+        else:
+            assert torch.equal(x, y), k  # parameters and BatchNorm statistics alike
+    assert decoder_moved
+    with pytest.raises(ValueError, match="--init"):
+        train(tiny_samples / "samples", tiny_samples / "decoder_stage_alone",
+              TrainSettings(steps=1, batch=4, decoder_only=True), progress=False)
+
+
 def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     store = SampleStore(tiny_samples / "samples")
     whole = _batches(store, 4, 0, True, True)
