@@ -55,16 +55,19 @@ extension: $(STAMP)
 # 2 min 40 s on 2026-12-21), and a third stage of 2000 steps on the training samples of all
 # five, from the second stage's weights, with the CAD fields centred as the pipeline feeds them
 # and the heatmap BCE weighing the target voxels above 0.12 (13 min 21 s with loading the
-# samples on 2026-12-21, about 0.38 s a step; about 2 h 15 min in all by the sum of the steps
-# measured on that host, not one run). The
+# samples on 2026-12-21, about 0.38 s a step), then a fourth stage of 1000 steps from the third's
+# weights that trains the heatmap decoder alone with a soft Dice term added to its loss
+# (--decoder-only --dice 1: 0.30 s a step alone on 2026-12-22, about 5.5 minutes with loading the
+# samples); about 2 h 21 min in all by the sum of the steps measured on those hosts, not one run. The
 # first two stages read the CAD models where their files leave them (--cad-frame file), as they
 # were trained. See model/README.md for the figures of the shipped run.
 WEIGHTS_WORK ?= build/weights
-# The third stage's data and settings, but for its --out and --steps (make ablations runs it too).
-THIRD_STAGE = --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
+# The third and fourth stages' data and settings, but for their --init, --out and --steps.
+LATE_STAGES = --data $(WEIGHTS_WORK)/train_samples $(WEIGHTS_WORK)/train_samples2 $(WEIGHTS_WORK)/train_samples3 \
 	$(WEIGHTS_WORK)/train_samples_clean $(WEIGHTS_WORK)/train_samples_single --val $(WEIGHTS_WORK)/val_samples \
-	--config small --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 --validate-every 1000 \
-	--init $(WEIGHTS_WORK)/run2/weights.pt --positive-level 0.12
+	--config small --lr 5e-4 --seed 2 --positives 10 --stretch 0.25 --validate-every 1000 --positive-level 0.12
+# The third stage but for its --out and --steps (make ablations runs it too).
+THIRD_STAGE = $(LATE_STAGES) --init $(WEIGHTS_WORK)/run2/weights.pt
 weights: $(STAMP)
 	$(BIN)/scan2cad synth --out $(WEIGHTS_WORK)/data --scenes 60 --seed 1 --models-per-family 48 --no-vox
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data --out $(WEIGHTS_WORK)/train_samples --split train
@@ -87,10 +90,13 @@ weights: $(STAMP)
 		--scan-style clean --kinds single
 	$(BIN)/scan2cad samples --data $(WEIGHTS_WORK)/data_single --out $(WEIGHTS_WORK)/train_samples_single --split train
 	$(BIN)/scan2cad train $(THIRD_STAGE) --out $(WEIGHTS_WORK)/run4 --steps 2000
-	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run4/weights.pt model/weights/scan2cad_small.pt
+	$(BIN)/scan2cad train $(LATE_STAGES) --init $(WEIGHTS_WORK)/run4/weights.pt --out $(WEIGHTS_WORK)/run5 \
+		--steps 1000 --dice 1 --decoder-only
+	mkdir -p model/weights && cp $(WEIGHTS_WORK)/run5/weights.pt model/weights/scan2cad_small.pt
 	cp $(WEIGHTS_WORK)/run/curves.png model/weights/training_curves.png
 	cp $(WEIGHTS_WORK)/run2/curves.png model/weights/training_curves_stage2.png
 	cp $(WEIGHTS_WORK)/run4/curves.png model/weights/training_curves_stage3.png
+	cp $(WEIGHTS_WORK)/run5/curves.png model/weights/training_curves_stage4.png
 
 # The paper's Table 1 ablations on our data, after make weights (its samples and second stage):
 # the third stage as shipped but 1000 steps long, then without symmetric targets, without the
