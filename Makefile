@@ -116,18 +116,23 @@ ablations: $(STAMP)
 	$(call ablation,no_compatibility,--no-compat)
 	$(call ablation,none,--no-symmetry --no-scale --no-compat)
 
-# Pruning's learned candidate ranker (core/candidate_ranker.json), from the shipped weights in
-# about 25 minutes on 2 cores: two sets of 24 synthetic rooms (CAD libraries seed 19 and 7, no
-# model in common with the network's training), a bench run on each that writes every candidate
-# pruning ranked (its rank without a ranker), and the fit of the trees to them (seconds).
+# Pruning's learned candidate ranker (core/candidate_ranker.json), from the network's third stage
+# in about 25 to 30 minutes on 2 cores: two sets of 24 synthetic rooms (CAD libraries seed 19 and
+# 7, no model in common with the network's training), a bench run on each that writes every
+# candidate pruning ranked (its rank without a ranker), and the fit of the trees to them
+# (seconds). The third stage, not the shipped fourth: trees fit to the fourth stage's candidates
+# placed fewer objects with it than these (model/README.md). The shipped trees came from the
+# third stage's shipped bytes: git show 1e500b4:model/weights/scan2cad_small.pt > FILE, then
+# make ranker RANKER_WEIGHTS=FILE.
 RANKER_WORK ?= build/ranker
+RANKER_WEIGHTS ?= $(WEIGHTS_WORK)/run4/weights.pt
 ranker: $(STAMP)
 	$(BIN)/scan2cad synth --out $(RANKER_WORK)/rooms19 --scenes 24 --seed 19 --no-vox
 	$(BIN)/scan2cad synth --out $(RANKER_WORK)/rooms7 --scenes 24 --seed 7 --no-vox
 	$(BIN)/scan2cad bench --data $(RANKER_WORK)/rooms19 --out $(RANKER_WORK)/bench19 \
-		--candidates $(RANKER_WORK)/candidates19 --prune ranker=
+		--candidates $(RANKER_WORK)/candidates19 --prune ranker= --weights $(RANKER_WEIGHTS)
 	$(BIN)/scan2cad bench --data $(RANKER_WORK)/rooms7 --out $(RANKER_WORK)/bench7 \
-		--candidates $(RANKER_WORK)/candidates7 --prune ranker=
+		--candidates $(RANKER_WORK)/candidates7 --prune ranker= --weights $(RANKER_WEIGHTS)
 	$(BIN)/scan2cad train-ranker --set $(RANKER_WORK)/rooms19 $(RANKER_WORK)/candidates19 \
 		--set $(RANKER_WORK)/rooms7 $(RANKER_WORK)/candidates7 --out core/candidate_ranker.json
 
