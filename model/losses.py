@@ -18,7 +18,7 @@ POSITIVE_WEIGHT = 64.0   # w(x) on target voxels above POSITIVE_LEVEL
 NLL_WEIGHT = 64.0        # v
 POSITIVE_LEVEL = 0.05    # target voxels counted as positive (within about 5 voxels of a keypoint)
 # The Dice term scores sigmoid(DICE_SHARPNESS x S): with sigmoid(S) itself the many background
-# voxels' small values outweigh the blob (on the shipped weights' heatmaps of 64 validation
+# voxels' small values outweigh the blob (on the third stage's heatmaps of 64 validation
 # positives a soft F1 of 0.12 against the F1 of 0.34 at 0.5; 0.28 with the sharpness of 4).
 DICE_SHARPNESS = 4.0
 WEIGHTS = {"heatmap": 1.0, "compat": 0.1, "scale": 0.2}
