@@ -121,9 +121,9 @@ ablations: $(STAMP)
 # 7, no model in common with the network's training), a bench run on each that writes every
 # candidate pruning ranked (its rank without a ranker), and the fit of the trees to them
 # (seconds). The third stage, not the shipped fourth: trees fit to the fourth stage's candidates
-# placed fewer objects with it than these (347 against 355 in three room sets; model/README.md). The shipped trees came from the
-# third stage's shipped bytes: git show 1e500b4:model/weights/scan2cad_small.pt > FILE, then
-# make ranker RANKER_WEIGHTS=FILE.
+# placed fewer objects with it than these (347 against 355 in three room sets; model/README.md).
+# The shipped trees came from the third stage's shipped bytes:
+# git show 1e500b4:model/weights/scan2cad_small.pt > FILE, then make ranker RANKER_WEIGHTS=FILE.
 RANKER_WORK ?= build/ranker
 RANKER_WEIGHTS ?= $(WEIGHTS_WORK)/run4/weights.pt
 ranker: $(STAMP)

@@ -84,17 +84,19 @@ class TrainSettings:
 # Settings that runs made before they existed ran with, where that differs from today's default.
 _BEFORE_THE_SETTING = {"cad_frame": "file"}
 
-# What --decoder-only leaves as --init gave it: all but the heatmap decoder.
-_OUTSIDE_THE_DECODER = ("scan_encoder", "cad_encoder", "bottleneck", "compatibility", "scale")
+def _outside_the_decoder(net: CorrespondenceNet) -> list[torch.nn.Module]:
+    """What --decoder-only leaves as --init gave it: every part of the network but the heatmap
+    decoder, so a part added to the network later is kept too rather than trained unnoticed."""
+    return [module for name, module in net.named_children() if name != "decoder"]
 
 
 def _train_mode(net: CorrespondenceNet, settings: TrainSettings) -> None:
-    """Training mode, but for the modules a decoder-only run keeps: in eval mode their
+    """Training mode, but for the parts a decoder-only run keeps: in eval mode their
     BatchNorm layers neither update their statistics nor normalise by the batch's."""
     net.train()
     if settings.decoder_only:
-        for name in _OUTSIDE_THE_DECODER:
-            getattr(net, name).eval()
+        for module in _outside_the_decoder(net):
+            module.eval()
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
@@ -295,8 +297,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         for p in net.cad_encoder.layers[:2].parameters():
             p.requires_grad_(False)
     if settings.decoder_only:
-        for name in _OUTSIDE_THE_DECODER:
-            getattr(net, name).requires_grad_(False)
+        for module in _outside_the_decoder(net):
+            module.requires_grad_(False)
     opt = _make_optimizer(net, settings)
     if checkpoint.is_file():
         opt.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["optimizer"])
