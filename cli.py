@@ -116,7 +116,7 @@ def _cmd_train(args) -> int:
                              validate_every=args.validate_every, max_minutes=args.max_minutes,
                              positive_level=args.positive_level, dice=args.dice, decoder_only=args.decoder_only,
                              init=args.init,
-                             cad_frame=args.cad_frame)
+                             cad_frame=args.cad_frame, compile=args.compile)
     info = train(args.data, args.out, settings, val_samples=args.val)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
@@ -570,6 +570,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decoder-only", action="store_true",
                    help="train only the heatmap decoder of the --init weights; the encoders and the compatibility "
                         "and scale heads stay as they are")
+    p.add_argument("--compile", action="store_true",
+                   help="train through torch.compile: steps about a fifth faster on a CPU after some seconds "
+                        "of compiling (needs a C++ compiler; the rounding differs, so the weights do too)")
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")

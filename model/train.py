@@ -26,6 +26,9 @@
   bottleneck and the compatibility and scale heads, their BatchNorm statistics too, stay as the
   weights gave them, so a heatmap loss can be changed without moving the compatibility scores
   that pruning and its ranker were fit to (the shipped fourth stage, ``--dice 1``).
+- ``--compile`` trains through torch.compile (a C++ compiler needed): a first-stage step about a
+  fifth faster on a 2-core CPU, the same losses to rounding but not the same bits, so the
+  shipped stages, made without it, are not remade with it.
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
@@ -79,6 +82,7 @@ class TrainSettings:
     dice: float = 0.0             # weight of the soft Dice term in the heatmap loss (0: the paper's loss alone)
     decoder_only: bool = False    # train the heatmap decoder alone, the rest as --init gave it
     cad_frame: str = "centred"    # the CAD fields as the pipeline feeds them, or "file": where the files leave the models
+    compile: bool = False         # train through torch.compile (needs a C++ compiler): faster steps, other rounding
 
 
 # Settings that runs made before they existed ran with, where that differs from today's default.
@@ -256,6 +260,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                          "so give a level from 0 up to (not including) 1")
     if settings.decoder_only and not settings.init:
         raise ValueError("--decoder-only trains the heatmap decoder of trained weights: give them with --init")
+    if settings.compile:
+        _check_compiler()
     checkpoint = out / "checkpoint.pt"
     # Checked before the samples load (minutes for several folders) and before the run folder
     # is made, so that a wrong --init fails at once and leaves no half-made run behind.
@@ -308,6 +314,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
 
     # Resuming starts the batch sequence where the checkpoint left it: the same batches as an
     # uninterrupted run would see next.
+    forward = _compiled(net) if settings.compile else net
     stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
                                  settings.positives, settings.stretch))
     bar = Progress(settings.steps - step, "train") if progress else None
@@ -322,7 +329,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
             for group in opt.param_groups:
                 group["lr"] = _lr_at(step, settings)
             scan, cad, heat, scale, label = next(stream)
-            pred = net(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
+            pred = forward(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
             losses = correspondence_loss(pred, heat, scale, label, switches, settings.positive_level,
                                           settings.dice)
             opt.zero_grad()
@@ -350,6 +357,22 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info
+
+
+def _compiled(net: CorrespondenceNet):
+    """The training forward pass through torch.compile: fusing each BatchNorm and ReLU into
+    fewer passes over the 32^3 and 16^3 feature volumes makes a step about a fifth faster on
+    a CPU (model/README.md). Only the training pass: validation and the saved weights use
+    ``net`` itself, whose parameters the compiled module shares."""
+    return torch.compile(net)
+
+
+def _check_compiler() -> None:
+    import shutil
+
+    if not any(shutil.which(cc) for cc in ("g++", "c++", "clang++")):
+        raise RuntimeError("--compile needs a C++ compiler on the PATH (torch.compile builds its CPU kernels "
+                           "with one); install g++ or train without --compile")
 
 
 def _weights_to_start_from(settings: TrainSettings) -> tuple[dict, object]:

@@ -282,6 +282,33 @@ def test_a_decoder_only_stage_moves_the_decoder_and_nothing_else(tiny_samples):
               TrainSettings(steps=1, batch=4, decoder_only=True), progress=False)
 
 
+def test_a_compiled_run_trains_the_network_an_eager_run_does(tiny_samples, monkeypatch):
+    # SGD, whose steps are proportional to the gradients: Adam's normalised steps would turn the
+    # rounding of near-zero gradients (a convolution's under a BatchNorm) into whole steps.
+    settings = TrainSettings(steps=1, batch=4, positives=2, pretrain_steps=0, optimizer="sgd")
+    train(tiny_samples / "samples", tiny_samples / "eager", settings, progress=False)
+    train(tiny_samples / "samples", tiny_samples / "compiled", TrainSettings(**{**settings.__dict__, "compile": True}),
+          progress=False)
+    losses = [np.loadtxt(tiny_samples / run / "train_log.csv", delimiter=",", skiprows=1, ndmin=2)[:, 2]
+              for run in ("eager", "compiled")]
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-2)
+    torch.manual_seed(settings.seed)
+    start = CorrespondenceNet().state_dict()  # the seeded initial network both runs began from
+    eager, _ = weights_io.load_weights(tiny_samples / "eager" / "weights.pt")
+    compiled, _ = weights_io.load_weights(tiny_samples / "compiled" / "weights.pt")
+    for (k, e), (_, c) in zip(eager.state_dict().items(), compiled.state_dict().items()):
+        if e.is_floating_point():
+            # The saved parameters and BatchNorm statistics are the ones the compiled pass trained (an
+            # untrained tensor reads 1); rounding moves a near-zero gradient by up to a tenth here.
+            step = float((e - start[k]).norm())
+            assert float((c - e).norm()) <= 0.3 * step + 1e-7, k
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    with pytest.raises(RuntimeError, match="C\\+\\+ compiler"):
+        train(tiny_samples / "samples", tiny_samples / "no_compiler", TrainSettings(**{**settings.__dict__, "compile": True}),
+              progress=False)
+    assert not (tiny_samples / "no_compiler").exists()  # said before the samples load and the run folder is made
+
+
 def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     store = SampleStore(tiny_samples / "samples")
     whole = _batches(store, 4, 0, True, True)
