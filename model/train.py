@@ -314,7 +314,9 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
 
     # Resuming starts the batch sequence where the checkpoint left it: the same batches as an
     # uninterrupted run would see next.
-    forward = _compiled(net) if settings.compile else net
+    # Only the training pass is compiled: validation and the saved weights use ``net`` itself,
+    # whose parameters and BatchNorm statistics the compiled module shares.
+    forward = torch.compile(net) if settings.compile else net
     stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
                                  settings.positives, settings.stretch))
     bar = Progress(settings.steps - step, "train") if progress else None
@@ -357,14 +359,6 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info
-
-
-def _compiled(net: CorrespondenceNet):
-    """The training forward pass through torch.compile: fusing each BatchNorm and ReLU into
-    fewer passes over the 32^3 and 16^3 feature volumes makes a step about a fifth faster on
-    a CPU (model/README.md). Only the training pass: validation and the saved weights use
-    ``net`` itself, whose parameters the compiled module shares."""
-    return torch.compile(net)
 
 
 def _check_compiler() -> None:

@@ -291,7 +291,7 @@ def test_a_compiled_run_trains_the_network_an_eager_run_does(tiny_samples, monke
           progress=False)
     losses = [np.loadtxt(tiny_samples / run / "train_log.csv", delimiter=",", skiprows=1, ndmin=2)[:, 2]
               for run in ("eager", "compiled")]
-    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-2)
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-4)  # the same forward pass, to rounding
     torch.manual_seed(settings.seed)
     start = CorrespondenceNet().state_dict()  # the seeded initial network both runs began from
     eager, _ = weights_io.load_weights(tiny_samples / "eager" / "weights.pt")
