@@ -87,6 +87,9 @@ class TrainSettings:
 
 # Settings that runs made before they existed ran with, where that differs from today's default.
 _BEFORE_THE_SETTING = {"cad_frame": "file"}
+# Settings that say when to stop, not how to train: a run stopped by its time budget goes on
+# when rerun with a larger one, and ends where a run without the stop would.
+_STOPPING_SETTINGS = ("max_minutes",)
 
 def _outside_the_decoder(net: CorrespondenceNet) -> list[torch.nn.Module]:
     """What --decoder-only leaves as --init gave it: every part of the network but the heatmap
@@ -286,7 +289,10 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         state = torch.load(checkpoint, map_location="cpu", weights_only=True)
         # A run from before a setting existed ran with its default then.
         made_with = {**json.loads(json.dumps(asdict(TrainSettings()))), **_BEFORE_THE_SETTING, **state["settings"]}
-        if made_with != json.loads(json.dumps(asdict(settings))):
+        asked = json.loads(json.dumps(asdict(settings)))
+        for key in _STOPPING_SETTINGS:
+            del made_with[key], asked[key]
+        if made_with != asked:
             raise ValueError(f"{checkpoint} was made with other settings; use another --out or the same settings")
         net.load_state_dict(state["model"])
         step, elapsed_before = int(state["step"]), float(state["elapsed"])

@@ -237,11 +237,15 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
     train(tiny_samples / "samples", cut, TrainSettings(**{**settings.__dict__, "steps": 6, "max_minutes": 0.0}), progress=False)
     assert len((cut / "train_log.csv").read_text().splitlines()) == 2  # stopped after one step
     with pytest.raises(ValueError, match="other settings"):
-        train(tiny_samples / "samples", cut, settings, progress=False)
+        train(tiny_samples / "samples", cut, TrainSettings(**{**settings.__dict__, "lr": 5e-4}), progress=False)
+    # A larger time budget (here none) is not another run: the run goes on from its checkpoint.
+    train(tiny_samples / "samples", cut, settings, progress=False)
+    assert len((cut / "train_log.csv").read_text().splitlines()) == 7
     a, _ = weights_io.load_weights(straight / "weights.pt")
-    b, _ = weights_io.load_weights(run / "weights.pt")
-    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
-        assert torch.equal(x, y), k  # the same seed, the same run
+    for other in (run, cut):
+        b, _ = weights_io.load_weights(other / "weights.pt")
+        for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+            assert torch.equal(x, y), (other.name, k)  # the same seed, the same run
 
 
 def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_samples):
