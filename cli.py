@@ -574,8 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train through torch.compile: steps about a fifth faster on a CPU after some seconds "
                         "of compiling (needs a C++ compiler; the rounding differs, so the weights do too)")
     p.add_argument("--validate-every", type=int, default=500, help="steps between validations (default 500)")
-    p.add_argument("--max-minutes", type=float, help="stop (and save) when this much training time is spent in all; "
-                   "rerun with a larger budget to go on")
+    p.add_argument("--max-minutes", type=float,
+                   help="stop (and save) when this much training time is spent in all; rerun with a larger "
+                        "budget to go on")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--init", help="start from these trained weights (a second stage: no pre-training, its own "
                                   "learning-rate schedule)")
