@@ -298,13 +298,14 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
         step, elapsed_before = int(state["step"]), float(state["elapsed"])
         log(f"resumed at step {step}")
     else:
-        (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
         if start_from is not None:
             trained, steps = start_from
             net.load_state_dict(trained)
             log(f"started from {settings.init} ({steps} steps)")
         elif settings.pretrain_steps:
             pretrain_cad_encoder(net, store.dfs, settings.pretrain_steps, settings.seed, log)
+    # Written on every start, so that after a resume with a larger budget it shows the one in force.
+    (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
     if settings.freeze_pretrained:
         for p in net.cad_encoder.layers[:2].parameters():
             p.requires_grad_(False)

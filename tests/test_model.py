@@ -241,6 +241,7 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
     # A larger time budget (here none) is not another run: the run goes on from its checkpoint.
     train(tiny_samples / "samples", cut, settings, progress=False)
     assert len((cut / "train_log.csv").read_text().splitlines()) == 7
+    assert json.loads((cut / "settings.json").read_text())["max_minutes"] is None
     a, _ = weights_io.load_weights(straight / "weights.pt")
     for other in (run, cut):
         b, _ = weights_io.load_weights(other / "weights.pt")
