@@ -140,6 +140,12 @@ def _cmd_eval_correspondences(args) -> int:
         ap = "-" if f["compat_ap"] is None else f"{f['compat_ap']:.3f}"
         print(f"  {name:10s} {f['n_samples']:6d} samples ({f['n_positive']:5d} positive): heatmap F1 "
               f"{100 * f['heatmap_f1']:5.1f} %, compatibility AP {ap}")
+    # The F1 pools voxels: a rotation-symmetric model's ring of targets weighs many times a point's.
+    pooled = max(figures["target_voxels"], 1)
+    print("by symmetry (share of the target voxels the F1 pools):")
+    for name, f in figures["per_symmetry"].items():
+        print(f"  {name:20s} {f['n_positive']:5d} positive, {100 * f['target_voxels'] / pooled:5.1f} % of target voxels: "
+              f"heatmap F1 {100 * f['heatmap_f1']:5.1f} %")
     if args.json:
         write_json(args.json, figures, indent=1)
         print(f"wrote {args.json}")

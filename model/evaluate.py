@@ -20,15 +20,17 @@ from .train import stack_samples
 from .weights import load_weights
 
 
-def _add_batch(net, metrics: CorrespondenceMetrics, per_class: dict[str, CorrespondenceMetrics], items,
-               classes: list[str]) -> None:
+def _add_batch(net, metrics: CorrespondenceMetrics, groups: dict[str, dict[str, CorrespondenceMetrics]], items,
+               names: dict[str, list[str]]) -> None:
+    """Scores a batch overall and in each grouping: ``names[grouping]`` names each sample's group."""
     scan, cad, heatmap, scale, label = stack_samples(items)
     out = net(scan, cad)
     metrics.add(out, heatmap, scale, label)
-    for name in sorted(set(classes)):
-        rows = torch.tensor([i for i, c in enumerate(classes) if c == name])
-        per_class.setdefault(name, CorrespondenceMetrics(metrics.compatibility, metrics.scale)).add(
-            {k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
+    for grouping, of_sample in names.items():
+        for name in sorted(set(of_sample)):
+            rows = torch.tensor([i for i, n in enumerate(of_sample) if n == name])
+            groups[grouping].setdefault(name, CorrespondenceMetrics(metrics.compatibility, metrics.scale)).add(
+                {k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
 
 
 def validation_samples(dataset: str | Path, split: str = "val", cache: str | Path | None = None) -> Path:
@@ -50,27 +52,32 @@ def _has_centred_fields(folder: Path) -> bool:
 @torch.no_grad()
 def evaluate_correspondences(samples: str | Path, weights: str | Path | None = None, limit: int | None = None,
                              batch: int = 32, cad_frame: str = "centred") -> dict:
-    """The figures over all samples, and ``per_class``: the same figures over the samples of each
+    """The figures over all samples; ``per_class``: the same figures over the samples of each
     benchmark class's CAD models (its positives against the negatives that pair a scan point
-    with one of its models), which shows the classes the network does not carry to unseen models."""
+    with one of its models), which shows the classes the network does not carry to unseen models;
+    ``per_symmetry``: the same over the samples of each symmetry tag's models. The F1 pools voxels,
+    and a rotation-symmetric model's target is a ring of copies, so each group's ``target_voxels``
+    says how much of the pooled F1 it carries."""
     net, info = load_weights(weights)
     net = inference_copy(net)
     trained = info.get("settings", {})
     metrics = CorrespondenceMetrics(trained.get("compat", True), trained.get("scale", True))
-    per_class: dict[str, CorrespondenceMetrics] = {}
-    items, classes = [], []
+    groups: dict[str, dict[str, CorrespondenceMetrics]] = {"per_class": {}, "per_symmetry": {}}
+    items, names = [], {grouping: [] for grouping in groups}
     for i, s in enumerate(iterate_samples(samples, shuffle=False, cad_frame=cad_frame)):
         if limit is not None and i >= limit:
             break
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
-        classes.append(benchmark_class(s["cad_key"].split("_")[0]))
+        names["per_class"].append(benchmark_class(s["cad_key"].split("_")[0]))
+        names["per_symmetry"].append(s["sym"])
         if len(items) == batch:
-            _add_batch(net, metrics, per_class, items, classes)
-            items, classes = [], []
+            _add_batch(net, metrics, groups, items, names)
+            items, names = [], {grouping: [] for grouping in groups}
     if items:
-        _add_batch(net, metrics, per_class, items, classes)
+        _add_batch(net, metrics, groups, items, names)
     summary = metrics.summary()
-    summary["per_class"] = {name: m.summary() for name, m in sorted(per_class.items())}
+    for grouping, by_name in groups.items():
+        summary[grouping] = {name: m.summary() for name, m in sorted(by_name.items())}
     if metrics.compatibility:
         precision, recall = metrics.precision_recall()
         idx = np.linspace(0, len(precision) - 1, min(50, len(precision))).astype(int)

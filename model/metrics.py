@@ -66,4 +66,4 @@ class CorrespondenceMetrics:
                 "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
                 "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
                                         if self.scale_errors and self.scale else None),
-                "n_samples": int(len(labels)), "n_positive": int(labels.sum())}
+                "n_samples": int(len(labels)), "n_positive": int(labels.sum()), "target_voxels": self.tp + self.fn}

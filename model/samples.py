@@ -497,8 +497,9 @@ class SampleStore:
 def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buffer_shards: int = 4,
                     kinds: tuple[int, ...] | None = None, symmetric: bool = True, cad_frame: str = "centred"):
     """Stream samples as dicts of float arrays: scan (64^3, metres), cad (32^3, voxel units),
-    heatmap (32^3), scale (3,), label, kind. Shards are read a few at a time (little memory;
-    for evaluation, where order does not matter; training draws from a :class:`SampleStore`).
+    heatmap (32^3), scale (3,), label, kind, cad_key and sym (the model's symmetry tag). Shards
+    are read a few at a time (little memory; for evaluation, where order does not matter;
+    training draws from a :class:`SampleStore`).
     ``symmetric=False`` leaves the symmetric copies out of the heatmap targets (an ablation)."""
     folder = Path(folder)
     with np.load(folder / "cads.npz") as c:
@@ -536,4 +537,4 @@ def iterate_samples(folder: str | Path, shuffle: bool = True, seed: int = 0, buf
             crop = d["crops"][i] if "crops" in d else _unpack_crop(d["packed"][d["crop_of"][i]])
             yield {"scan": dequantise(crop, float(d["truncation"])), "cad": dfs[c], "heatmap": heat,
                    "scale": np.nan_to_num(scale).astype(np.float32), "label": label, "kind": int(d["kind"][i]),
-                   "cad_key": keys[c]}
+                   "cad_key": keys[c], "sym": syms[c]}

@@ -436,6 +436,13 @@ def test_eval_correspondences_cli_writes_the_contract(tiny_samples, tmp_path):
     assert sum(f["n_positive"] for f in per_class.values()) == data["n_positive"]
     assert all((f["compat_ap"] is None) == (f["n_positive"] == 0) for f in per_class.values())
     assert any(line.split()[:1] == [name.split()[0]] for line in proc.stdout.splitlines() for name in per_class)
+    # And per symmetry tag, with the target voxels each group brings to the pooled F1.
+    per_symmetry = data["per_symmetry"]
+    assert per_symmetry and set(per_symmetry) <= {"__SYM_NONE", "__SYM_ROTATE_UP_2", "__SYM_ROTATE_UP_4",
+                                                  "__SYM_ROTATE_UP_INF"}
+    assert sum(f["n_samples"] for f in per_symmetry.values()) == 40
+    assert sum(f["target_voxels"] for f in per_symmetry.values()) == data["target_voxels"] > 0
+    assert any(line.split()[:1] == [name] for line in proc.stdout.splitlines() for name in per_symmetry)
 
     # Weights trained without the compatibility loss are scored on every pair, with no AP.
     weights_io.save_weights(tmp_path / "no_cp.pt", net, {"settings": {"compat": False, "scale": True}})
