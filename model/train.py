@@ -14,8 +14,9 @@
   before the main training (``--pretrain-steps``), its first two blocks then frozen
   (``--freeze-pretrained``), the paper's "PT" variants.
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
-  the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` and
-  ``curves.png``; the final weights ``weights.pt``. Seeded: the same command gives the same run.
+  the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` (with the
+  F1 over the samples of models without symmetry beside the pooled one) and ``curves.png``; the
+  final weights ``weights.pt``. Seeded: the same command gives the same run.
 - ``--positive-level L``: the heatmap BCE weighs the target voxels above L 64 times (the paper's
   w(x); default 0.05, the first two stages' of the shipped weights; their third: 0.12). A higher
   level weighs a smaller ball around each keypoint and gives larger predicted blobs: more
@@ -50,6 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.geometry import symmetry_order
 from ..core.progress import Progress
 from .losses import POSITIVE_LEVEL, LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
@@ -197,22 +199,34 @@ def _prefetch(generator, depth: int = 3):
 
 
 def validation_batches(folder: Path, count: int, batch: int = 32, cad_frame: str = "centred"):
-    items = []
+    """Batches of (scan, cad, heatmap, scale, label, asymmetric): ``asymmetric`` marks the samples
+    of CAD models without a rotation symmetry."""
+    items, asymmetric = [], []
     for s in iterate_samples(folder, shuffle=True, seed=12345, cad_frame=cad_frame):
         items.append((s["scan"], s["cad"], s["heatmap"], s["scale"], s["label"]))
+        asymmetric.append(symmetry_order(s["sym"]) == 1)
         if len(items) == count:
             break
-    return [stack_samples(items[i:i + batch]) for i in range(0, len(items), batch)]
+    return [(*stack_samples(items[i:i + batch]), torch.tensor(asymmetric[i:i + batch]))
+            for i in range(0, len(items), batch)]
 
 
 @torch.no_grad()
 def evaluate_batches(net: CorrespondenceNet, batches, compatibility: bool = True, scale: bool = True) -> dict:
-    """The figures over validation batches; ``compatibility`` / ``scale``: whether those heads were trained."""
+    """The figures over validation batches; ``compatibility`` / ``scale``: whether those heads were
+    trained. ``heatmap_f1_asymmetric`` is the F1 over the samples of models without symmetry:
+    the pooled F1 counts voxels, and the rings of rotation-symmetric models' targets carry most
+    of it, so it hides how well a point is found (model/README.md, "By symmetry tag")."""
     net.eval()
     metrics = CorrespondenceMetrics(compatibility, scale)
-    for scan, cad, heat, scale, label in batches:
-        metrics.add(net(scan, cad), heat, scale, label)
-    return metrics.summary()
+    asymmetric_metrics = CorrespondenceMetrics(compatibility, scale)
+    for scan, cad, heat, scale, label, asymmetric in batches:
+        out = net(scan, cad)
+        metrics.add(out, heat, scale, label)
+        if asymmetric.any():
+            asymmetric_metrics.add({k: v[asymmetric] for k, v in out.items()}, heat[asymmetric],
+                                   scale[asymmetric], label[asymmetric])
+    return {**metrics.summary(), "heatmap_f1_asymmetric": asymmetric_metrics.summary()["heatmap_f1"]}
 
 
 def pretrain_cad_encoder(net: CorrespondenceNet, distance_fields: np.ndarray, steps: int, seed: int, log=None) -> None:
@@ -387,11 +401,17 @@ def _weights_to_start_from(settings: TrainSettings) -> tuple[dict, object]:
     return trained.state_dict(), info.get("steps", "?")
 
 
+VAL_LOG_KEYS = ["heatmap_f1", "heatmap_f1_asymmetric", "compat_ap", "compat_accuracy", "scale_error_percent"]
+
+
 def _append_val(path: Path, step: int, figures: dict) -> None:
     new = not path.is_file()
+    keys = VAL_LOG_KEYS
+    if not new:  # a run resumed from before a column was added keeps its file's columns
+        with open(path, newline="") as f:
+            keys = next(csv.reader(f))[1:]
     with open(path, "a", newline="") as f:
         writer = csv.writer(f)
-        keys = ["heatmap_f1", "compat_ap", "compat_accuracy", "scale_error_percent"]
         if new:
             writer.writerow(["step", *keys])
         # A figure the ablation does not train (its head is untrained) is an empty cell.
@@ -435,6 +455,9 @@ def plot_curves(run: Path) -> Path | None:
         vrows = list(csv.DictReader(open(val)))
         vs = [int(r["step"]) for r in vrows]
         axes[1].plot(vs, [float(r["heatmap_f1"]) for r in vrows], "o-", label="heatmap F1")
+        if all(r.get("heatmap_f1_asymmetric") for r in vrows):
+            axes[1].plot(vs, [float(r["heatmap_f1_asymmetric"]) for r in vrows], "o-",
+                         label="heatmap F1, models without symmetry")
         if all(r["compat_ap"] for r in vrows):
             axes[1].plot(vs, [float(r["compat_ap"]) for r in vrows], "o-", label="compatibility AP")
         axes[1].set_ylim(0, 1)

@@ -249,6 +249,31 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
             assert torch.equal(x, y), (other.name, k)  # the same seed, the same run
 
 
+def test_training_validation_logs_the_f1_of_models_without_symmetry(tiny_samples, tmp_path):
+    from scan2cad.model.evaluate import evaluate_correspondences
+    from scan2cad.model.train import evaluate_batches, validation_batches
+
+    run = tmp_path / "run"
+    train(tiny_samples / "samples", run, TrainSettings(steps=2, batch=4, pretrain_steps=0, val_samples=16),
+          val_samples=tiny_samples / "samples", progress=False)
+    header = (run / "val_log.csv").read_text().splitlines()[0].split(",")
+    assert header == ["step", "heatmap_f1", "heatmap_f1_asymmetric", "compat_ap", "compat_accuracy",
+                      "scale_error_percent"]
+    # Over all samples the training figure is the evaluation's figure for the __SYM_NONE group.
+    # An untrained network that accepts every pair: its heatmap logits lie about zero, a part of
+    # them above, so the F1s are not 0.
+    torch.manual_seed(0)
+    net = CorrespondenceNet(CONFIGS["small"]).eval()
+    with torch.no_grad():
+        net.compatibility[-1].bias.fill_(3.0)
+    weights_io.save_weights(tmp_path / "w.pt", net)
+    figures = evaluate_batches(net, validation_batches(tiny_samples / "samples", 10 ** 6))
+    by_tag = evaluate_correspondences(tiny_samples / "samples", tmp_path / "w.pt")["per_symmetry"]
+    assert set(by_tag) - {"__SYM_NONE"}, "the samples should hold symmetric models too"
+    assert figures["heatmap_f1_asymmetric"] == pytest.approx(by_tag["__SYM_NONE"]["heatmap_f1"], rel=1e-3)
+    assert figures["heatmap_f1_asymmetric"] != pytest.approx(figures["heatmap_f1"], rel=0.1)
+
+
 def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_samples):
     first = tiny_samples / "stage1"
     train(tiny_samples / "samples", first, TrainSettings(steps=2, batch=4, pretrain_steps=0), progress=False)
