@@ -29,8 +29,8 @@ def _add_batch(net, metrics: CorrespondenceMetrics, groups: dict[str, dict[str, 
     for grouping, of_sample in names.items():
         for name in sorted(set(of_sample)):
             rows = torch.tensor([i for i, n in enumerate(of_sample) if n == name])
-            groups[grouping].setdefault(name, CorrespondenceMetrics(metrics.compatibility, metrics.scale)).add(
-                {k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
+            groups[grouping].setdefault(name, CorrespondenceMetrics(metrics.compatibility, metrics.scale)).add_rows(
+                out, heatmap, scale, label, rows)
 
 
 def validation_samples(dataset: str | Path, split: str = "val", cache: str | Path | None = None) -> Path:

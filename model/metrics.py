@@ -44,6 +44,11 @@ class CorrespondenceMetrics:
             err = (out["scale"][positive] / scale[positive] - 1).abs().mean(1)
             self.scale_errors.append(100 * err.cpu().numpy())
 
+    def add_rows(self, out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor,
+                 rows: torch.Tensor) -> None:
+        """Adds the batch's ``rows`` alone (indices or a boolean mask): a group's figures."""
+        self.add({k: v[rows] for k, v in out.items()}, heatmap[rows], scale[rows], label[rows])
+
     def precision_recall(self) -> tuple[np.ndarray, np.ndarray]:
         scores, labels = np.concatenate(self.scores), np.concatenate(self.labels) > 0.5
         order = np.argsort(-scores, kind="stable")

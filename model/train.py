@@ -224,8 +224,7 @@ def evaluate_batches(net: CorrespondenceNet, batches, compatibility: bool = True
         out = net(scan, cad)
         metrics.add(out, heat, scale, label)
         if asymmetric.any():
-            asymmetric_metrics.add({k: v[asymmetric] for k, v in out.items()}, heat[asymmetric],
-                                   scale[asymmetric], label[asymmetric])
+            asymmetric_metrics.add_rows(out, heat, scale, label, asymmetric)
     return {**metrics.summary(), "heatmap_f1_asymmetric": asymmetric_metrics.summary()["heatmap_f1"]}
 
 
