@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT := out/demo
 
-.PHONY: demo test extension weights ranker ablations clean
+.PHONY: demo test extension weights ranker ablations ablations-pretraining clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "Python 3.11 is needed (the bpy module exists only for it): make PYTHON=python3.11 ...")'
@@ -115,6 +115,24 @@ ablations: $(STAMP)
 	$(call ablation,no_scale,--no-scale)
 	$(call ablation,no_compatibility,--no-compat)
 	$(call ablation,none,--no-symmetry --no-scale --no-compat)
+
+# The paper's pre-training rows of Table 1, which act at the start of training, so each is a
+# first stage from nothing: the first library's samples (make weights' first three commands),
+# 3000 steps of its first stage's recipe, with the CAD encoder pre-trained for 300 steps (the
+# recipe's), not pre-trained, and pre-trained with its first 1 or all 3 blocks then fixed.
+# About 75 minutes for the four on 2 cores; the figures of 2026-12-24 are in model/README.md.
+PRETRAINING_STAGE = --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/val_samples --config small \
+	--steps 3000 --positives 10 --stretch 0.25 --validate-every 1000
+define pretraining_ablation
+	$(BIN)/scan2cad train $(PRETRAINING_STAGE) --out $(ABLATION_WORK)/$(1) $(2)
+	$(BIN)/scan2cad eval-correspondences --samples $(WEIGHTS_WORK)/val_samples \
+		--weights $(ABLATION_WORK)/$(1)/weights.pt --json $(ABLATION_WORK)/$(1).json
+endef
+ablations-pretraining: $(STAMP)
+	$(call pretraining_ablation,pt_none_fixed,)
+	$(call pretraining_ablation,no_pt,--pretrain-steps 0)
+	$(call pretraining_ablation,pt_1_fixed,--freeze-pretrained 1)
+	$(call pretraining_ablation,pt_3_fixed,--freeze-pretrained 3)
 
 # Pruning's learned candidate ranker (core/candidate_ranker.json), from the network's third stage
 # in about 25 to 30 minutes on 2 cores: two sets of 24 synthetic rooms (CAD libraries seed 19 and

@@ -563,7 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adamw (default) or sgd (the paper's, momentum 0.9)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--pretrain-steps", type=int, default=300, help="CAD auto-encoder pre-training steps (0: none)")
-    p.add_argument("--freeze-pretrained", action="store_true", help="freeze the pre-trained CAD encoder blocks")
+    p.add_argument("--freeze-pretrained", type=int, default=0, metavar="N",
+                   help="keep the first N of the CAD encoder's 3 blocks as pre-training left them (the paper's "
+                        "PT variants: 1 or 3; default 0)")
     p.add_argument("--no-symmetry", action="store_true", help="ablation: targets without symmetric copies")
     p.add_argument("--no-compat", action="store_true",
                    help="ablation: no compatibility loss (eval-correspondences then scores every pair)")

@@ -82,7 +82,7 @@ class ScanEncoder(nn.Module):
 
 
 class CadEncoder(nn.Module):
-    """32^3 DF -> C x 4^3. ``layers[:2]`` are the blocks frozen after pre-training."""
+    """32^3 DF -> C x 4^3 in three blocks, the first of which ``--freeze-pretrained`` can fix."""
 
     def __init__(self, c: tuple[int, int, int]):
         super().__init__()

@@ -11,8 +11,8 @@
   in the paper). The paper's SGD (momentum 0.9, lr 0.01) is ``--optimizer sgd``; in the few
   thousand steps a CPU session affords, Adam reaches a far lower loss.
 - CAD encoder pre-training: an auto-encoder on the distance fields of the samples' CAD models
-  before the main training (``--pretrain-steps``), its first two blocks then frozen
-  (``--freeze-pretrained``), the paper's "PT" variants.
+  before the main training (``--pretrain-steps``), its first blocks then fixed
+  (``--freeze-pretrained N``: 1 or 3 of its 3 blocks, the paper's "PT (1/3 fix)" and "(3/3 fix)").
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` (with the
   F1 over the samples of models without symmetry beside the pooled one) and ``curves.png``; the
@@ -69,7 +69,7 @@ class TrainSettings:
     optimizer: str = "adamw"
     seed: int = 0
     pretrain_steps: int = 300
-    freeze_pretrained: bool = False
+    freeze_pretrained: int = 0    # CAD encoder blocks (of 3) kept as pre-training left them
     positives: int | None = None  # positive samples a batch; None draws batches uniformly
     stretch: float = 0.0          # CAD models stretched per axis by up to 1 + stretch (half the samples)
     symmetry: bool = True         # ablation: False trains on targets without symmetric copies
@@ -99,13 +99,20 @@ def _outside_the_decoder(net: CorrespondenceNet) -> list[torch.nn.Module]:
     return [module for name, module in net.named_children() if name != "decoder"]
 
 
-def _train_mode(net: CorrespondenceNet, settings: TrainSettings) -> None:
-    """Training mode, but for the parts a decoder-only run keeps: in eval mode their
-    BatchNorm layers neither update their statistics nor normalise by the batch's."""
-    net.train()
+def _fixed_parts(net: CorrespondenceNet, settings: TrainSettings) -> list[torch.nn.Module]:
+    """The parts a run keeps as they start: all but the decoder (--decoder-only) or the CAD
+    encoder's first pre-trained blocks (--freeze-pretrained)."""
     if settings.decoder_only:
-        for module in _outside_the_decoder(net):
-            module.eval()
+        return _outside_the_decoder(net)
+    return list(net.cad_encoder.layers[:settings.freeze_pretrained])
+
+
+def _train_mode(net: CorrespondenceNet, settings: TrainSettings) -> None:
+    """Training mode, but for the parts the run keeps fixed: in eval mode their BatchNorm
+    layers neither update their statistics nor normalise by the batch's."""
+    net.train()
+    for module in _fixed_parts(net, settings):
+        module.eval()
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
@@ -276,6 +283,11 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                          "so give a level from 0 up to (not including) 1")
     if settings.decoder_only and not settings.init:
         raise ValueError("--decoder-only trains the heatmap decoder of trained weights: give them with --init")
+    if not 0 <= settings.freeze_pretrained <= 3:
+        raise ValueError(f"--freeze-pretrained {settings.freeze_pretrained}: the CAD encoder has 3 blocks; give 0 to 3")
+    if settings.freeze_pretrained and (settings.init or not settings.pretrain_steps):
+        raise ValueError("--freeze-pretrained fixes the blocks that pre-training trained: it needs --pretrain-steps "
+                         "above 0 and no --init")
     if settings.compile:
         _check_compiler()
     checkpoint = out / "checkpoint.pt"
@@ -319,12 +331,8 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
             pretrain_cad_encoder(net, store.dfs, settings.pretrain_steps, settings.seed, log)
     # Written on every start, so that after a resume with a larger budget it shows the one in force.
     (out / "settings.json").write_text(json.dumps(asdict(settings), indent=1))
-    if settings.freeze_pretrained:
-        for p in net.cad_encoder.layers[:2].parameters():
-            p.requires_grad_(False)
-    if settings.decoder_only:
-        for module in _outside_the_decoder(net):
-            module.requires_grad_(False)
+    for module in _fixed_parts(net, settings):
+        module.requires_grad_(False)
     opt = _make_optimizer(net, settings)
     if checkpoint.is_file():
         opt.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["optimizer"])

@@ -312,6 +312,28 @@ def test_a_decoder_only_stage_moves_the_decoder_and_nothing_else(tiny_samples):
               TrainSettings(steps=1, batch=4, decoder_only=True), progress=False)
 
 
+def test_freeze_pretrained_keeps_the_first_cad_blocks_as_pretraining_left_them(tiny_samples):
+    # Zero steps save the network as pre-training left it (the same seed, so the same pre-training).
+    pretrained_run, run = tiny_samples / "pretrained_only", tiny_samples / "pt_1_fixed"
+    train(tiny_samples / "samples", pretrained_run, TrainSettings(steps=0, batch=4, pretrain_steps=5), progress=False)
+    train(tiny_samples / "samples", run, TrainSettings(steps=3, batch=4, positives=2, pretrain_steps=5,
+                                                       freeze_pretrained=1), progress=False)
+    pretrained, _ = weights_io.load_weights(pretrained_run / "weights.pt")
+    after, _ = weights_io.load_weights(run / "weights.pt")
+    moved = {k for (k, x), (_, y) in zip(pretrained.state_dict().items(), after.state_dict().items())
+             if not torch.equal(x, y)}
+    assert not {k for k in moved if k.startswith("cad_encoder.layers.0.")}  # parameters and BatchNorm statistics
+    assert {k for k in moved if k.startswith("cad_encoder.layers.1.")}
+    assert {k for k in moved if k.startswith("decoder.")}
+    for settings, message in ((TrainSettings(steps=1, batch=4, freeze_pretrained=4), "3 blocks"),
+                              (TrainSettings(steps=1, batch=4, pretrain_steps=0, freeze_pretrained=1), "pre-training"),
+                              (TrainSettings(steps=1, batch=4, freeze_pretrained=1, init=str(run / "weights.pt")),
+                               "no --init")):
+        with pytest.raises(ValueError, match=message):
+            train(tiny_samples / "samples", tiny_samples / "pt_refused", settings, progress=False)
+    assert not (tiny_samples / "pt_refused").exists()
+
+
 def test_a_compiled_run_trains_the_network_an_eager_run_does(tiny_samples, monkeypatch):
     # SGD, whose steps are proportional to the gradients: Adam's normalised steps would turn the
     # rounding of near-zero gradients (a convolution's under a BatchNorm) into whole steps.
