@@ -82,7 +82,7 @@ class ScanEncoder(nn.Module):
 
 
 class CadEncoder(nn.Module):
-    """32^3 DF -> C x 4^3 in three blocks, the first of which ``--freeze-pretrained`` can fix."""
+    """32^3 DF -> C x 4^3 in three blocks; ``--freeze-pretrained N`` fixes the first N after pre-training."""
 
     def __init__(self, c: tuple[int, int, int]):
         super().__init__()
