@@ -104,10 +104,13 @@ weights: $(STAMP)
 # evaluated on the validation samples ($(ABLATION_WORK)/NAME.json). 64 minutes for the five on
 # 2 cores; the figures of 2026-12-21 are in model/README.md ("Ablations").
 ABLATION_WORK ?= build/ablations
-define ablation
-	$(BIN)/scan2cad train $(THIRD_STAGE) --out $(ABLATION_WORK)/$(1) --steps 1000 $(2)
+define evaluate_ablation
 	$(BIN)/scan2cad eval-correspondences --samples $(WEIGHTS_WORK)/val_samples \
 		--weights $(ABLATION_WORK)/$(1)/weights.pt --json $(ABLATION_WORK)/$(1).json
+endef
+define ablation
+	$(BIN)/scan2cad train $(THIRD_STAGE) --out $(ABLATION_WORK)/$(1) --steps 1000 $(2)
+	$(call evaluate_ablation,$(1))
 endef
 ablations: $(STAMP)
 	$(call ablation,full,)
@@ -125,8 +128,7 @@ PRETRAINING_STAGE = --data $(WEIGHTS_WORK)/train_samples --val $(WEIGHTS_WORK)/v
 	--steps 3000 --positives 10 --stretch 0.25 --validate-every 1000
 define pretraining_ablation
 	$(BIN)/scan2cad train $(PRETRAINING_STAGE) --out $(ABLATION_WORK)/$(1) $(2)
-	$(BIN)/scan2cad eval-correspondences --samples $(WEIGHTS_WORK)/val_samples \
-		--weights $(ABLATION_WORK)/$(1)/weights.pt --json $(ABLATION_WORK)/$(1).json
+	$(call evaluate_ablation,$(1))
 endef
 ablations-pretraining: $(STAMP)
 	$(call pretraining_ablation,pt_none_fixed,)
