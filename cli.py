@@ -117,7 +117,7 @@ def _cmd_train(args) -> int:
                              positive_level=args.positive_level, dice=args.dice, decoder_only=args.decoder_only,
                              init=args.init,
                              cad_frame=args.cad_frame, compile=args.compile)
-    info = train(args.data, args.out, settings, val_samples=args.val)
+    info = train(args.data, args.out, settings, val_samples=args.val, device=args.device)
     print(f"trained {info['steps']} steps in {info['train_seconds'] / 60:.1f} min; weights: {Path(args.out) / 'weights.pt'}, "
           f"curves: {Path(args.out) / 'curves.png'}")
     return 0
@@ -586,6 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop (and save) when this much training time is spent in all; rerun with a larger "
                         "budget to go on")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--device", default="cpu", help="torch device to train on (default cpu; cuda for a GPU)")
     p.add_argument("--init", help="start from these trained weights (a second stage: no pre-training, its own "
                                   "learning-rate schedule)")
     _cad_frame_argument(p)

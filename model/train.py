@@ -30,6 +30,9 @@
 - ``--compile`` trains through torch.compile (a C++ compiler needed): a first-stage step about a
   fifth faster on a 2-core CPU, the same losses to rounding but not the same bits, so the
   shipped stages, made without it, are not remade with it.
+- ``--device cuda`` trains on a GPU: the batches are made on the CPU and moved over, and a run
+  begun there may resume on a CPU (the device is where a run computes, not how it trains). The
+  shipped stages were trained on a CPU.
 - ``--init WEIGHTS`` starts a new run from trained weights (a second stage with its own
   learning-rate schedule and a fresh optimiser) instead of from pre-training.
 - ``--cad-frame``: the CAD fields as the pipeline feeds them, each model centred on its box
@@ -38,9 +41,12 @@
 """
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import csv
 import functools
 import json
+import os
 import queue
 import threading
 import time
@@ -116,27 +122,49 @@ def _train_mode(net: CorrespondenceNet, settings: TrainSettings) -> None:
 
 
 def _batches(store: SampleStore, batch: int, seed: int, rotate: bool, symmetry: bool, start_step: int = 0,
-             positives: int | None = None, stretch: float = 0.0):
+             positives: int | None = None, stretch: float = 0.0, workers: int = 1):
     """Endless batches as torch tensors, starting at batch ``start_step`` of the sequence (for
     resuming). Without ``positives`` every batch is drawn from all samples at once (each epoch
     its own seeded permutation); with it, each batch holds that many positive samples and fills
     the rest with negatives (see :func:`_balanced_plan`). With ``stretch``, each sample's CAD
     model is stretched with probability one half (negatives too, so a resampled field is no
-    hint of a match)."""
+    hint of a match). ``workers`` threads make batches ahead, in order: each batch is a function
+    of its step alone, so any number of them gives the same sequence."""
     plan = (_balanced_plan(store.label, batch, positives, seed, start_step) if positives
             else _uniform_plan(len(store), batch, seed, start_step))
-    for step, (indices, turns) in enumerate(plan, start=start_step):
-        rng = np.random.default_rng([seed, step, 2])
-        items = []
-        for i, turn in zip(indices, turns):
-            factors = None
-            if stretch and rng.random() < 0.5:
-                c = int(store.cad[i])
-                factors = draw_stretch(rng, stretch, store.centres[c], *store.surface_extent(c), store.syms[c])
-            s = store.sample(int(i), symmetric=symmetry, stretch=factors)
-            scan = np.rot90(s["scan"], k=int(turn), axes=(0, 1)) if rotate else s["scan"]
-            items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
-        yield stack_samples(items)
+    make = functools.partial(_make_batch, store, seed, rotate, symmetry, stretch)
+    steps = ((step, indices, turns) for step, (indices, turns) in enumerate(plan, start=start_step))
+    if workers <= 1:
+        for item in steps:
+            yield make(*item)
+        return
+    # Unpacking the crops and resampling stretched fields is numpy and zlib work that releases
+    # the GIL, so threads share it out (a GPU outruns one thread's batches).
+    pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="batches")
+    ahead: collections.deque = collections.deque()
+    try:
+        for item in steps:
+            ahead.append(pool.submit(make, *item))
+            if len(ahead) > 2 * workers:
+                yield ahead.popleft().result()
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _make_batch(store: SampleStore, seed: int, rotate: bool, symmetry: bool, stretch: float, step: int,
+                indices: np.ndarray, turns: np.ndarray):
+    """Batch ``step`` of the plan: its samples, stretched and turned by draws seeded by the step."""
+    rng = np.random.default_rng([seed, step, 2])
+    items = []
+    for i, turn in zip(indices, turns):
+        factors = None
+        if stretch and rng.random() < 0.5:
+            c = int(store.cad[i])
+            factors = draw_stretch(rng, stretch, store.centres[c], *store.surface_extent(c), store.syms[c])
+        s = store.sample(int(i), symmetric=symmetry, stretch=factors)
+        scan = np.rot90(s["scan"], k=int(turn), axes=(0, 1)) if rotate else s["scan"]
+        items.append((np.ascontiguousarray(scan), s["cad"], s["heatmap"], s["scale"], s["label"]))
+    return stack_samples(items)
 
 
 def _uniform_plan(n: int, batch: int, seed: int, step: int):
@@ -227,8 +255,9 @@ def evaluate_batches(net: CorrespondenceNet, batches, compatibility: bool = True
     net.eval()
     metrics = CorrespondenceMetrics(compatibility, scale)
     asymmetric_metrics = CorrespondenceMetrics(compatibility, scale)
+    device = next(net.parameters()).device
     for scan, cad, heat, scale, label, asymmetric in batches:
-        out = net(scan, cad)
+        out = {k: v.cpu() for k, v in net(scan.to(device), cad.to(device)).items()}
         metrics.add(out, heat, scale, label)
         if asymmetric.any():
             asymmetric_metrics.add_rows(out, heat, scale, label, asymmetric)
@@ -238,14 +267,15 @@ def evaluate_batches(net: CorrespondenceNet, batches, compatibility: bool = True
 def pretrain_cad_encoder(net: CorrespondenceNet, distance_fields: np.ndarray, steps: int, seed: int, log=None) -> None:
     """Auto-encode the samples' CAD distance fields (MSE), so the CAD encoder starts from shape features."""
     dfs = torch.from_numpy(np.ascontiguousarray(distance_fields, dtype=np.float32))
-    decoder = CadDecoder(net.config.cad_channels[2])
+    device = next(net.parameters()).device
+    decoder = CadDecoder(net.config.cad_channels[2]).to(device)
     params = list(net.cad_encoder.parameters()) + list(decoder.parameters())
     opt = torch.optim.AdamW(params, lr=2e-3)
     gen = torch.Generator().manual_seed(seed)
     net.cad_encoder.train()
     for step in range(steps):
         idx = torch.randint(len(dfs), (min(32, len(dfs)),), generator=gen)
-        df = dfs[idx]
+        df = dfs[idx].to(device)
         target = torch.clamp(df, 0, 4.0) / 4.0
         loss = torch.nn.functional.mse_loss(decoder(net.encode_cad(df))[:, 0], target)
         opt.zero_grad()
@@ -269,9 +299,9 @@ def _lr_at(step: int, settings: TrainSettings) -> float:
 
 
 def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings: TrainSettings = TrainSettings(),
-          val_samples: str | Path | None = None, progress: bool = True) -> dict:
+          val_samples: str | Path | None = None, progress: bool = True, device: str = "cpu") -> dict:
     """Train on the samples of one folder or of several (say, the rooms of several CAD
-    libraries), drawn from together."""
+    libraries), drawn from together, on ``device`` (a torch device name)."""
     folders = [Path(samples)] if isinstance(samples, (str, Path)) else [Path(f) for f in samples]
     out = Path(out)
     if settings.config not in CONFIGS:
@@ -288,6 +318,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     if settings.freeze_pretrained and (settings.init or not settings.pretrain_steps):
         raise ValueError("--freeze-pretrained fixes the blocks that pre-training trained: it needs --pretrain-steps "
                          "above 0 and no --init")
+    device = _checked_device(device)
     if settings.compile:
         _check_compiler()
     checkpoint = out / "checkpoint.pt"
@@ -300,7 +331,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
     # Channels-last 3D tensors make the CPU convolutions (oneDNN) about a quarter faster.
-    net = CorrespondenceNet(CONFIGS[settings.config]).to(memory_format=torch.channels_last_3d)
+    net = CorrespondenceNet(CONFIGS[settings.config]).to(device, memory_format=torch.channels_last_3d)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.csv"
     step = 0
@@ -346,7 +377,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     # whose parameters and BatchNorm statistics the compiled module shares.
     forward = torch.compile(net) if settings.compile else net
     stream = _prefetch(_batches(store, settings.batch, settings.seed, True, settings.symmetry, step,
-                                 settings.positives, settings.stretch))
+                                 settings.positives, settings.stretch, _batch_workers(device)))
     bar = Progress(settings.steps - step, "train") if progress else None
     started = time.perf_counter()
     new_log = not log_path.is_file()
@@ -358,7 +389,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
             _train_mode(net, settings)
             for group in opt.param_groups:
                 group["lr"] = _lr_at(step, settings)
-            scan, cad, heat, scale, label = next(stream)
+            scan, cad, heat, scale, label = (t.to(device) for t in next(stream))
             pred = forward(_channels_last(scan), _channels_last(cad), decode=label > 0.5)
             losses = correspondence_loss(pred, heat, scale, label, switches, settings.positive_level,
                                           settings.dice)
@@ -383,10 +414,30 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
                 log(f"stopped at step {step}: the {settings.max_minutes} minute budget is spent")
                 break
     info = {"steps": step, "train_seconds": elapsed_before + time.perf_counter() - started,
-            "settings": asdict(settings), "samples": [str(f) for f in folders]}
+            "settings": asdict(settings), "samples": [str(f) for f in folders], "device": str(device)}
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info
+
+
+def _checked_device(name: str) -> torch.device:
+    """The torch device ``name``, refused at once where torch cannot compute on it."""
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise ValueError(f"--device {name!r}: not a torch device name (cpu, cuda, cuda:1, ...)") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this torch ({torch.__version__}) sees no CUDA GPU; train with --device cpu")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: training runs on cpu or cuda")
+    return device
+
+
+def _batch_workers(device: torch.device) -> int:
+    """Threads that make batches: on a CPU one, as the network's steps take the cores and last
+    several times a batch's making (model/README.md); on a GPU, whose steps are far shorter,
+    most of the cores (the batches are the same either way)."""
+    return 1 if device.type == "cpu" else max(1, min(8, (os.cpu_count() or 1) - 1))
 
 
 def _check_compiler() -> None:

@@ -226,7 +226,8 @@ def test_training_runs_logs_checkpoints_and_resumes(tiny_samples):
     settings = TrainSettings(steps=6, batch=4, pretrain_steps=5, checkpoint_every=3, validate_every=3, val_samples=16)
     run = tiny_samples / "run"
     info = train(tiny_samples / "samples", run, settings, val_samples=tiny_samples / "samples", progress=False)
-    assert info["steps"] == 6 and (run / "weights.pt").is_file() and (run / "curves.png").stat().st_size > 5000
+    assert info["steps"] == 6 and info["device"] == "cpu"
+    assert (run / "weights.pt").is_file() and (run / "curves.png").stat().st_size > 5000
     rows = (run / "train_log.csv").read_text().splitlines()
     assert rows[0].startswith("step,lr,loss") and len(rows) == 7
     assert len((run / "val_log.csv").read_text().splitlines()) == 3
@@ -361,6 +362,15 @@ def test_a_compiled_run_trains_the_network_an_eager_run_does(tiny_samples, monke
     assert not (tiny_samples / "no_compiler").exists()  # said before the samples load and the run folder is made
 
 
+def test_training_refuses_a_device_it_cannot_compute_on(tiny_samples, monkeypatch):
+    settings = TrainSettings(steps=1, batch=4, pretrain_steps=0)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for device, message in (("cuda", "sees no CUDA GPU"), ("gpu0", "not a torch device name"), ("meta", "cpu or cuda")):
+        with pytest.raises(ValueError, match=message):
+            train(tiny_samples / "samples", tiny_samples / "no_device", settings, progress=False, device=device)
+    assert not (tiny_samples / "no_device").exists()  # said before the samples load and the run folder is made
+
+
 def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     store = SampleStore(tiny_samples / "samples")
     whole = _batches(store, 4, 0, True, True)
@@ -372,6 +382,14 @@ def test_training_batches_mix_all_scans_and_resume_mid_sequence(tiny_samples):
     unrotated = _batches(store, 1, 0, False, True)
     total = sum(float(next(unrotated)[0].double().sum()) for _ in range(len(store)))
     assert total == pytest.approx(sum(float(store.sample(i)["scan"].astype(np.float64).sum()) for i in range(len(store))))
+
+
+def test_batches_made_by_several_threads_are_the_batches_one_thread_makes(tiny_samples):
+    store = SampleStore(tiny_samples / "samples")
+    one = _batches(store, 8, 0, True, True, start_step=2, positives=2, stretch=0.3)
+    three = _batches(store, 8, 0, True, True, start_step=2, positives=2, stretch=0.3, workers=3)
+    for _ in range(10):  # past the three threads' first window of batches made ahead
+        assert all(torch.equal(x, y) for x, y in zip(next(one), next(three)))
 
 
 def test_one_store_over_several_folders_keeps_every_sample_and_each_model_once(tiny_samples, tmp_path):
