@@ -436,7 +436,7 @@ def _checked_device(name: str) -> torch.device:
 def _batch_workers(device: torch.device) -> int:
     """Threads that make batches: on a CPU one, as the network's steps take the cores and last
     several times a batch's making (model/README.md); on a GPU, whose steps are far shorter,
-    most of the cores (the batches are the same either way)."""
+    all but one of the cores, at most 8 (the batches are the same either way)."""
     return 1 if device.type == "cpu" else max(1, min(8, (os.cpu_count() or 1) - 1))
 
 
