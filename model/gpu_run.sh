@@ -72,7 +72,7 @@ run train --data "$WORK/train_samples" --val "$WORK/val_samples" --out "$WORK/ru
 for f in weights.pt train_log.csv val_log.csv curves.png; do
     cp "$WORK/run/$f" "$OUT/" 2>/dev/null || true
 done
-trained=$("$PYTHON" -c "import csv, sys; print(list(csv.reader(open(sys.argv[1])))[-1][0])" "$WORK/run/train_log.csv")
+trained=$(tail -n 1 "$WORK/run/train_log.csv" | cut -d, -f1)  # the step of its last row
 if [ "$trained" -ge "$STEPS" ] || [ "$FINAL" = 1 ]; then
     run eval-correspondences --samples "$WORK/val_samples" --weights "$WORK/run/weights.pt" --json "$OUT/eval.json"
     say "evaluated the weights of step $trained"
