@@ -16,7 +16,7 @@ import torch
 from ..core.scan_sdf import ScanSDF
 from .network import CorrespondenceNet, heatmap_from_logits, inference_copy
 from .samples import scan_crop
-from .weights import load_weights
+from .weights import checked_device, load_weights
 
 
 @dataclass
@@ -48,9 +48,9 @@ def otsu_threshold(values: np.ndarray, bins: int = 64) -> float:
 class Predictor:
     def __init__(self, net: CorrespondenceNet | None = None, weights: str | None = None, device: str = "cpu",
                  batch: int = 16):
+        self.device, self.batch = checked_device(device), batch
         # A copy: the caller's network (a training run's, say) is left as it was.
-        self.net = inference_copy(net if net is not None else load_weights(weights, device)[0])
-        self.device, self.batch = device, batch
+        self.net = inference_copy(net if net is not None else load_weights(weights, self.device)[0]).to(self.device)
 
     @torch.no_grad()
     def encode_scan(self, scan: ScanSDF, keypoints: np.ndarray) -> torch.Tensor:

@@ -63,7 +63,7 @@ from .losses import POSITIVE_LEVEL, LossSwitches, correspondence_loss
 from .metrics import CorrespondenceMetrics
 from .network import CONFIGS, CadDecoder, CorrespondenceNet
 from .samples import SampleStore, draw_stretch, iterate_samples
-from .weights import load_weights, save_weights
+from .weights import checked_device, load_weights, save_weights
 
 
 @dataclass
@@ -318,7 +318,7 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     if settings.freeze_pretrained and (settings.init or not settings.pretrain_steps):
         raise ValueError("--freeze-pretrained fixes the blocks that pre-training trained: it needs --pretrain-steps "
                          "above 0 and no --init")
-    device = _checked_device(device)
+    device = checked_device(device)
     if settings.compile:
         _check_compiler()
     checkpoint = out / "checkpoint.pt"
@@ -418,19 +418,6 @@ def train(samples: str | Path | Sequence[str | Path], out: str | Path, settings:
     save_weights(out / "weights.pt", net, info)
     plot_curves(out)
     return info
-
-
-def _checked_device(name: str) -> torch.device:
-    """The torch device ``name``, refused at once where torch cannot compute on it."""
-    try:
-        device = torch.device(name)
-    except RuntimeError as error:
-        raise ValueError(f"--device {name!r}: not a torch device name (cpu, cuda, cuda:1, ...)") from error
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: this torch ({torch.__version__}) sees no CUDA GPU; train with --device cpu")
-    if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"--device {name}: training runs on cpu or cuda")
-    return device
 
 
 def _batch_workers(device: torch.device) -> int:

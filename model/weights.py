@@ -39,14 +39,33 @@ def _config_from(data: dict, path: Path) -> NetworkConfig:
     return cfg
 
 
-def load_weights(path: str | Path | None = None, device: str = "cpu") -> tuple[CorrespondenceNet, dict]:
-    """(network in eval mode, info) from a weights file; the shipped weights by default."""
+def checked_device(name: str | torch.device) -> torch.device:
+    """The torch device ``name``, refused with the reason where this torch cannot run the network
+    on it. Said before any file is read: torch would otherwise fail inside the weights file's
+    loading, and the error would look like a broken file."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"device {name!r}: not a torch device name (cpu, cuda, cuda:1, ...)") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {name}: the network runs on cpu or cuda")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {name}: this torch ({torch.__version__}) sees no CUDA GPU; use cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {name}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+    return device
+
+
+def load_weights(path: str | Path | None = None, device: str | torch.device = "cpu") -> tuple[CorrespondenceNet, dict]:
+    """(network in eval mode on ``device``, info) from a weights file; the shipped weights by default."""
+    device = checked_device(device)
     path = Path(path) if path else SHIPPED
     if not path.is_file():
         hint = " (the shipped weights are made by 'make weights')" if path == SHIPPED else ""
         raise FileNotFoundError(f"{path}: no such weights file{hint}")
     try:
-        data = torch.load(path, map_location=device, weights_only=True)
+        data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise WeightsError(f"{path}: not a readable weights file ({type(e).__name__}: {e})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:

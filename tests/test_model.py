@@ -445,6 +445,23 @@ def test_weights_load_without_pickle_and_are_checked(tmp_path):
         weights_io.load_weights(tmp_path / "junk.pt")
 
 
+def test_a_device_torch_cannot_use_is_named_as_such_not_blamed_on_the_weights(monkeypatch):
+    from scan2cad.model.inference import Predictor
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for load in (lambda d: weights_io.load_weights(device=d), lambda d: Predictor(device=d)):
+        for device, message in (("cuda", "sees no CUDA GPU"), ("gpu", "not a torch device name"),
+                                ("meta", "runs on cpu or cuda")):
+            with pytest.raises(ValueError, match=message) as refused:
+                load(device)
+            assert not isinstance(refused.value, weights_io.WeightsError)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match="has 1 CUDA GPU"):
+        Predictor(device="cuda:1")
+    assert Predictor(device=torch.device("cpu")).device == torch.device("cpu")
+
+
 def test_predictor_encodes_once_and_decodes_only_kept_pairs():
     from scan2cad.core.scan_sdf import ScanSDF
 
