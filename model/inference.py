@@ -46,8 +46,8 @@ def otsu_threshold(values: np.ndarray, bins: int = 64) -> float:
 
 
 class Predictor:
-    def __init__(self, net: CorrespondenceNet | None = None, weights: str | None = None, device: str = "cpu",
-                 batch: int = 16):
+    def __init__(self, net: CorrespondenceNet | None = None, weights: str | None = None,
+                 device: str | torch.device = "cpu", batch: int = 16):
         self.device, self.batch = checked_device(device), batch
         # A copy: the caller's network (a training run's, say) is left as it was.
         self.net = inference_copy(net if net is not None else load_weights(weights, self.device)[0]).to(self.device)

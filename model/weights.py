@@ -65,6 +65,7 @@ def load_weights(path: str | Path | None = None, device: str | torch.device = "c
         hint = " (the shipped weights are made by 'make weights')" if path == SHIPPED else ""
         raise FileNotFoundError(f"{path}: no such weights file{hint}")
     try:
+        # Read onto the CPU and moved after: a file saved from a GPU's tensors loads on any machine.
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise WeightsError(f"{path}: not a readable weights file ({type(e).__name__}: {e})") from None
