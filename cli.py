@@ -134,8 +134,8 @@ def _cmd_eval_correspondences(args) -> int:
     compat = ("compatibility not trained" if figures["compat_accuracy"] is None else
               f"compatibility AP {figures['compat_ap']:.3f} (accuracy {100 * figures['compat_accuracy']:.1f} %)")
     scale = "-" if figures["scale_error_percent"] is None else f"{figures['scale_error_percent']:.1f} %"
-    print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} %, "
-          f"{compat}, scale error {scale}")
+    print(f"{figures['n_samples']} samples ({figures['n_positive']} positive): heatmap F1 {100 * figures['heatmap_f1']:.1f} % "
+          f"({100 * figures['heatmap_f1_positives']:.1f} % over the positives' heatmaps alone), {compat}, scale error {scale}")
     for name, f in figures["per_class"].items():
         ap = "-" if f["compat_ap"] is None else f"{f['compat_ap']:.3f}"
         print(f"  {name:10s} {f['n_samples']:6d} samples ({f['n_positive']:5d} positive): heatmap F1 "
@@ -145,7 +145,7 @@ def _cmd_eval_correspondences(args) -> int:
     print("by symmetry (share of the target voxels the F1 pools):")
     for name, f in figures["per_symmetry"].items():
         print(f"  {name:20s} {f['n_positive']:5d} positive, {100 * f['target_voxels'] / pooled:5.1f} % of target voxels: "
-              f"heatmap F1 {100 * f['heatmap_f1']:5.1f} %")
+              f"heatmap F1 {100 * f['heatmap_f1']:5.1f} % ({100 * f['heatmap_f1_positives']:5.1f} % over the positives alone)")
     if args.json:
         write_json(args.json, figures, indent=1)
         print(f"wrote {args.json}")

@@ -3,7 +3,10 @@
 - Heatmap F1: voxel-wise, against the blurred target, both thresholded at 0.5 (the
   prediction is sigmoid(S)); a pair the compatibility head rejects (p < 0.5) predicts an
   empty heatmap, as the pipeline never decodes it. Counts are summed over all samples, so
-  negatives (two thirds of them) can only add false positives. A network trained without the
+  negatives (two thirds of them) can only add false positives. ``heatmap_f1_positives``: the
+  same over every positive's heatmap, accepted or not, and no negative's: the heatmaps' own
+  figure apart from the compatibility filter (the F1 a filter that accepted exactly the
+  positives would give), so a run is judged by both. A network trained without the
   compatibility loss (the "-CP" ablation) has no score to reject with: every pair is decoded,
   and its compatibility figures are None (its scale error too, without the scale loss).
 - Compatibility: precision-recall over the scores and average precision (the area under
@@ -24,6 +27,7 @@ class CorrespondenceMetrics:
         train without them); an untrained compatibility head rejects nothing."""
         self.compatibility, self.scale = compatibility, scale
         self.tp = self.fp = self.fn = 0
+        self.positives_counts = np.zeros(3, dtype=np.int64)  # tp, fp, fn over every positive's heatmap
         self.scores: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
         self.scale_errors: list[np.ndarray] = []
@@ -37,9 +41,11 @@ class CorrespondenceMetrics:
         self.tp += int((pred & target).sum())
         self.fp += int((pred & ~target).sum())
         self.fn += int((~pred & target).sum())
+        positive = label > 0.5
+        own, hit = torch.sigmoid(out["heatmap_logits"][positive]) >= 0.5, target[positive]
+        self.positives_counts += [int((own & hit).sum()), int((own & ~hit).sum()), int((~own & hit).sum())]
         self.scores.append(prob.cpu().numpy())
         self.labels.append(label.cpu().numpy())
-        positive = label > 0.5
         if positive.any():
             err = (out["scale"][positive] / scale[positive] - 1).abs().mean(1)
             self.scale_errors.append(100 * err.cpu().numpy())
@@ -65,9 +71,11 @@ class CorrespondenceMetrics:
         ranked = labels.any() and self.compatibility
         ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if ranked else None
         f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
+        tp, fp, fn = (int(n) for n in self.positives_counts)
         scores = np.concatenate(self.scores)
         return {"heatmap_f1": f1, "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
-                "heatmap_recall": self.tp / max(self.tp + self.fn, 1), "compat_ap": ap,
+                "heatmap_recall": self.tp / max(self.tp + self.fn, 1),
+                "heatmap_f1_positives": 2 * tp / max(2 * tp + fp + fn, 1), "compat_ap": ap,
                 "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
                 "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
                                         if self.scale_errors and self.scale else None),

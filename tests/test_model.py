@@ -153,6 +153,8 @@ def test_metrics_on_hand_made_predictions():
     out["compat_logit"] = torch.tensor([-1.0, 2.0, -5.0])  # the positive ranked second of three
     m2.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
     assert m2.summary()["compat_ap"] == pytest.approx(0.5)
+    # The positive is rejected now: the F1 loses its heatmap, the positives' own F1 keeps it.
+    assert m2.summary()["heatmap_f1"] == 0.0 and m2.summary()["heatmap_f1_positives"] == pytest.approx(0.5)
     m3 = CorrespondenceMetrics()  # negatives only: nothing to rank
     m3.add(out, heat, torch.full((3, 3), 2.0), torch.zeros(3))
     assert m3.summary()["compat_ap"] is None and m3.summary()["scale_error_percent"] is None
@@ -164,6 +166,7 @@ def test_metrics_on_hand_made_predictions():
     no_cp.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
     s = no_cp.summary()
     assert (no_cp.tp, no_cp.fp, no_cp.fn) == (1, 3, 1) and s["heatmap_f1"] == pytest.approx(2 / 6)
+    assert s["heatmap_f1_positives"] == pytest.approx(0.5)  # the negatives' blobs are not the heatmaps' own errors
     assert s["compat_ap"] is None and s["compat_accuracy"] is None and s["scale_error_percent"] is None
 
 
