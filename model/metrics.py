@@ -36,13 +36,14 @@ class CorrespondenceMetrics:
     def add(self, out: dict, heatmap: torch.Tensor, scale: torch.Tensor, label: torch.Tensor) -> None:
         prob = torch.sigmoid(out["compat_logit"])
         accepted = prob >= 0.5 if self.compatibility else torch.ones_like(prob, dtype=torch.bool)
-        pred = (torch.sigmoid(out["heatmap_logits"]) >= 0.5) & accepted[:, None, None, None]
+        above = torch.sigmoid(out["heatmap_logits"]) >= 0.5
+        pred = above & accepted[:, None, None, None]
         target = (heatmap >= TARGET_LEVEL) & (label > 0.5)[:, None, None, None]
         self.tp += int((pred & target).sum())
         self.fp += int((pred & ~target).sum())
         self.fn += int((~pred & target).sum())
         positive = label > 0.5
-        own, hit = torch.sigmoid(out["heatmap_logits"][positive]) >= 0.5, target[positive]
+        own, hit = above[positive], target[positive]
         self.positives_counts += [int((own & hit).sum()), int((own & ~hit).sum()), int((~own & hit).sum())]
         self.scores.append(prob.cpu().numpy())
         self.labels.append(label.cpu().numpy())
