@@ -21,6 +21,15 @@ import torch
 TARGET_LEVEL = 0.5  # the blurred target's voxels the F1 counts as the correspondence (the Dice loss term too)
 
 
+def _voxel_counts(pred: torch.Tensor, target: torch.Tensor) -> np.ndarray:
+    """(true positives, false positives, false negatives) of boolean voxel masks."""
+    return np.array([int((pred & target).sum()), int((pred & ~target).sum()), int((~pred & target).sum())])
+
+
+def _f1(tp: int, fp: int, fn: int) -> float:
+    return 2 * tp / max(2 * tp + fp + fn, 1)
+
+
 class CorrespondenceMetrics:
     def __init__(self, compatibility: bool = True, scale: bool = True):
         """``compatibility``, ``scale``: whether the network's heads were trained (the ablations
@@ -39,12 +48,10 @@ class CorrespondenceMetrics:
         above = torch.sigmoid(out["heatmap_logits"]) >= 0.5
         pred = above & accepted[:, None, None, None]
         target = (heatmap >= TARGET_LEVEL) & (label > 0.5)[:, None, None, None]
-        self.tp += int((pred & target).sum())
-        self.fp += int((pred & ~target).sum())
-        self.fn += int((~pred & target).sum())
+        tp, fp, fn = _voxel_counts(pred, target)
+        self.tp, self.fp, self.fn = self.tp + int(tp), self.fp + int(fp), self.fn + int(fn)
         positive = label > 0.5
-        own, hit = above[positive], target[positive]
-        self.positives_counts += [int((own & hit).sum()), int((own & ~hit).sum()), int((~own & hit).sum())]
+        self.positives_counts += _voxel_counts(above[positive], target[positive])
         self.scores.append(prob.cpu().numpy())
         self.labels.append(label.cpu().numpy())
         if positive.any():
@@ -71,12 +78,10 @@ class CorrespondenceMetrics:
         # Without a positive there is nothing to rank (a class of CAD models no val scene holds).
         ranked = labels.any() and self.compatibility
         ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if ranked else None
-        f1 = 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
-        tp, fp, fn = (int(n) for n in self.positives_counts)
         scores = np.concatenate(self.scores)
-        return {"heatmap_f1": f1, "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
+        return {"heatmap_f1": _f1(self.tp, self.fp, self.fn), "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
                 "heatmap_recall": self.tp / max(self.tp + self.fn, 1),
-                "heatmap_f1_positives": 2 * tp / max(2 * tp + fp + fn, 1), "compat_ap": ap,
+                "heatmap_f1_positives": _f1(*(int(n) for n in self.positives_counts)), "compat_ap": ap,
                 "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
                 "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
                                         if self.scale_errors and self.scale else None),
