@@ -15,7 +15,8 @@
   (``--freeze-pretrained N``: 1 or 3 of its 3 blocks, the paper's "PT (1/3 fix)" and "(3/3 fix)").
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` (with the
-  F1 over the samples of models without symmetry beside the pooled one) and ``curves.png``; the
+  F1 over the samples of models without symmetry and the F1 over the positives' heatmaps alone
+  beside the pooled one) and ``curves.png``; the
   final weights ``weights.pt``. Seeded: the same command gives the same run.
 - ``--positive-level L``: the heatmap BCE weighs the target voxels above L 64 times (the paper's
   w(x); default 0.05, the first two stages' of the shipped weights; their third: 0.12). A higher
@@ -446,7 +447,8 @@ def _weights_to_start_from(settings: TrainSettings) -> tuple[dict, object]:
     return trained.state_dict(), info.get("steps", "?")
 
 
-VAL_LOG_KEYS = ["heatmap_f1", "heatmap_f1_asymmetric", "compat_ap", "compat_accuracy", "scale_error_percent"]
+VAL_LOG_KEYS = ["heatmap_f1", "heatmap_f1_asymmetric", "heatmap_f1_positives", "compat_ap", "compat_accuracy",
+                "scale_error_percent"]
 
 
 def _append_val(path: Path, step: int, figures: dict) -> None:
@@ -503,6 +505,9 @@ def plot_curves(run: Path) -> Path | None:
         if all(r.get("heatmap_f1_asymmetric") for r in vrows):
             axes[1].plot(vs, [float(r["heatmap_f1_asymmetric"]) for r in vrows], "o-",
                          label="heatmap F1, models without symmetry")
+        if all(r.get("heatmap_f1_positives") for r in vrows):
+            axes[1].plot(vs, [float(r["heatmap_f1_positives"]) for r in vrows], "o-",
+                         label="heatmap F1, positives alone")
         if all(r["compat_ap"] for r in vrows):
             axes[1].plot(vs, [float(r["compat_ap"]) for r in vrows], "o-", label="compatibility AP")
         axes[1].set_ylim(0, 1)

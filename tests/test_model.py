@@ -261,8 +261,8 @@ def test_training_validation_logs_the_f1_of_models_without_symmetry(tiny_samples
     train(tiny_samples / "samples", run, TrainSettings(steps=2, batch=4, pretrain_steps=0, val_samples=16),
           val_samples=tiny_samples / "samples", progress=False)
     header = (run / "val_log.csv").read_text().splitlines()[0].split(",")
-    assert header == ["step", "heatmap_f1", "heatmap_f1_asymmetric", "compat_ap", "compat_accuracy",
-                      "scale_error_percent"]
+    assert header == ["step", "heatmap_f1", "heatmap_f1_asymmetric", "heatmap_f1_positives", "compat_ap",
+                      "compat_accuracy", "scale_error_percent"]
     # Over all samples the training figure is the evaluation's figure for the __SYM_NONE group.
     # An untrained network that accepts every pair: its heatmap logits lie about zero, a part of
     # them above, so the F1s are not 0.
@@ -272,10 +272,14 @@ def test_training_validation_logs_the_f1_of_models_without_symmetry(tiny_samples
         net.compatibility[-1].bias.fill_(3.0)
     weights_io.save_weights(tmp_path / "w.pt", net)
     figures = evaluate_batches(net, validation_batches(tiny_samples / "samples", 10 ** 6))
-    by_tag = evaluate_correspondences(tiny_samples / "samples", tmp_path / "w.pt")["per_symmetry"]
+    evaluation = evaluate_correspondences(tiny_samples / "samples", tmp_path / "w.pt")
+    by_tag = evaluation["per_symmetry"]
     assert set(by_tag) - {"__SYM_NONE"}, "the samples should hold symmetric models too"
     assert figures["heatmap_f1_asymmetric"] == pytest.approx(by_tag["__SYM_NONE"]["heatmap_f1"], rel=1e-3)
     assert figures["heatmap_f1_asymmetric"] != pytest.approx(figures["heatmap_f1"], rel=0.1)
+    # The positives' own figure is logged too; with every negative accepted it differs from the pooled one.
+    assert figures["heatmap_f1_positives"] == pytest.approx(evaluation["heatmap_f1_positives"], rel=1e-3)
+    assert figures["heatmap_f1_positives"] != pytest.approx(figures["heatmap_f1"], rel=0.05)
 
 
 def test_a_second_stage_starts_from_trained_weights_without_pretraining(tiny_samples):
