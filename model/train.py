@@ -16,8 +16,8 @@
 - Checkpoints every ``--checkpoint-every`` steps and at the end (``checkpoint.pt``); a rerun with
   the same ``--out`` resumes where it stopped. Logs: ``train_log.csv``, ``val_log.csv`` (with the
   F1 over the samples of models without symmetry and the F1 over the positives' heatmaps alone
-  beside the pooled one) and ``curves.png``; the
-  final weights ``weights.pt``. Seeded: the same command gives the same run.
+  beside the pooled one) and ``curves.png``; the final weights ``weights.pt``. Seeded: the same
+  command gives the same run.
 - ``--positive-level L``: the heatmap BCE weighs the target voxels above L 64 times (the paper's
   w(x); default 0.05, the first two stages' of the shipped weights; their third: 0.12). A higher
   level weighs a smaller ball around each keypoint and gives larger predicted blobs: more
