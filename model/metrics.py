@@ -47,10 +47,10 @@ class CorrespondenceMetrics:
         accepted = prob >= 0.5 if self.compatibility else torch.ones_like(prob, dtype=torch.bool)
         above = torch.sigmoid(out["heatmap_logits"]) >= 0.5
         pred = above & accepted[:, None, None, None]
-        target = (heatmap >= TARGET_LEVEL) & (label > 0.5)[:, None, None, None]
+        positive = label > 0.5
+        target = (heatmap >= TARGET_LEVEL) & positive[:, None, None, None]
         tp, fp, fn = _voxel_counts(pred, target)
         self.tp, self.fp, self.fn = self.tp + int(tp), self.fp + int(fp), self.fn + int(fn)
-        positive = label > 0.5
         self.positives_counts += _voxel_counts(above[positive], target[positive])
         self.scores.append(prob.cpu().numpy())
         self.labels.append(label.cpu().numpy())
@@ -81,7 +81,7 @@ class CorrespondenceMetrics:
         scores = np.concatenate(self.scores)
         return {"heatmap_f1": _f1(self.tp, self.fp, self.fn), "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
                 "heatmap_recall": self.tp / max(self.tp + self.fn, 1),
-                "heatmap_f1_positives": _f1(*(int(n) for n in self.positives_counts)), "compat_ap": ap,
+                "heatmap_f1_positives": _f1(*self.positives_counts.tolist()), "compat_ap": ap,
                 "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
                 "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
                                         if self.scale_errors and self.scale else None),
