@@ -35,8 +35,8 @@ class CorrespondenceMetrics:
         """``compatibility``, ``scale``: whether the network's heads were trained (the ablations
         train without them); an untrained compatibility head rejects nothing."""
         self.compatibility, self.scale = compatibility, scale
-        self.tp = self.fp = self.fn = 0
-        self.positives_counts = np.zeros(3, dtype=np.int64)  # tp, fp, fn over every positive's heatmap
+        self.counts = np.zeros(3, dtype=np.int64)  # tp, fp, fn of the pooled F1
+        self.positives_counts = np.zeros(3, dtype=np.int64)  # the same over every positive's heatmap
         self.scores: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
         self.scale_errors: list[np.ndarray] = []
@@ -49,8 +49,7 @@ class CorrespondenceMetrics:
         pred = above & accepted[:, None, None, None]
         positive = label > 0.5
         target = (heatmap >= TARGET_LEVEL) & positive[:, None, None, None]
-        tp, fp, fn = _voxel_counts(pred, target)
-        self.tp, self.fp, self.fn = self.tp + int(tp), self.fp + int(fp), self.fn + int(fn)
+        self.counts += _voxel_counts(pred, target)
         self.positives_counts += _voxel_counts(above[positive], target[positive])
         self.scores.append(prob.cpu().numpy())
         self.labels.append(label.cpu().numpy())
@@ -79,10 +78,11 @@ class CorrespondenceMetrics:
         ranked = labels.any() and self.compatibility
         ap = float(np.sum(np.diff(np.concatenate([[0.0], recall])) * precision)) if ranked else None
         scores = np.concatenate(self.scores)
-        return {"heatmap_f1": _f1(self.tp, self.fp, self.fn), "heatmap_precision": self.tp / max(self.tp + self.fp, 1),
-                "heatmap_recall": self.tp / max(self.tp + self.fn, 1),
+        tp, fp, fn = self.counts.tolist()
+        return {"heatmap_f1": _f1(tp, fp, fn), "heatmap_precision": tp / max(tp + fp, 1),
+                "heatmap_recall": tp / max(tp + fn, 1),
                 "heatmap_f1_positives": _f1(*self.positives_counts.tolist()), "compat_ap": ap,
                 "compat_accuracy": float(np.mean((scores >= 0.5) == labels)) if self.compatibility else None,
                 "scale_error_percent": (float(np.mean(np.concatenate(self.scale_errors)))
                                         if self.scale_errors and self.scale else None),
-                "n_samples": int(len(labels)), "n_positive": int(labels.sum()), "target_voxels": self.tp + self.fn}
+                "n_samples": int(len(labels)), "n_positive": int(labels.sum()), "target_voxels": tp + fn}

@@ -147,7 +147,7 @@ def test_metrics_on_hand_made_predictions():
     out = {"heatmap_logits": logits, "compat_logit": torch.tensor([5.0, 2.0, -5.0]), "scale": torch.ones(3, 3)}
     m.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
     s = m.summary()
-    assert (m.tp, m.fp, m.fn) == (1, 1, 1) and s["heatmap_f1"] == pytest.approx(0.5)
+    assert tuple(m.counts) == (1, 1, 1) and s["heatmap_f1"] == pytest.approx(0.5)
     assert s["compat_ap"] == pytest.approx(1.0) and s["scale_error_percent"] == pytest.approx(50.0)
     m2 = CorrespondenceMetrics()
     out["compat_logit"] = torch.tensor([-1.0, 2.0, -5.0])  # the positive ranked second of three
@@ -165,7 +165,7 @@ def test_metrics_on_hand_made_predictions():
     out["heatmap_logits"][2, 5, 5, 5] = 10.0  # the rejected negative now predicts one voxel
     no_cp.add(out, heat, torch.full((3, 3), 2.0), torch.tensor([1.0, 0.0, 0.0]))
     s = no_cp.summary()
-    assert (no_cp.tp, no_cp.fp, no_cp.fn) == (1, 3, 1) and s["heatmap_f1"] == pytest.approx(2 / 6)
+    assert tuple(no_cp.counts) == (1, 3, 1) and s["heatmap_f1"] == pytest.approx(2 / 6)
     assert s["heatmap_f1_positives"] == pytest.approx(0.5)  # the negatives' blobs are not the heatmaps' own errors
     assert s["compat_ap"] is None and s["compat_accuracy"] is None and s["scale_error_percent"] is None
 
